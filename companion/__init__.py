@@ -1,0 +1,1 @@
+"""Companion-computer program: lands a multicopter on a moving platform."""

@@ -1,0 +1,1 @@
+"""sitl_mock: MAVLink mock autopilot, ground vehicle and downward camera simulator."""

@@ -1,0 +1,436 @@
+"""A model of ArduCopter's rules, driven by typed requests.
+
+Modes by ArduCopter's custom_mode numbers, arming, takeoff, landing, the
+guided-mode setpoint frames and timeout, RTL to home and the auto-disarm, as
+observed on ArduCopter SITL (V4.7). The MAVLink server translates messages to
+and from this model; the lockstep harness drives it directly, so every figure
+the project reports includes these rules.
+
+The model steers with the EKF's estimate, not the ground truth: a position hold
+drifts with the EKF, as a real one does.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from sitl_mock.frames import level_to_world_xy, wrap_pi
+from sitl_mock.vehicle import VehicleCommand
+from sitl_mock.world import World
+
+
+class Mode(IntEnum):
+    """ArduCopter custom_mode numbers (the modes this model implements)."""
+
+    STABILIZE = 0
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+    BRAKE = 17
+
+
+class MavResult(IntEnum):
+    """MAV_RESULT values, as COMMAND_ACK carries them."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class LandedState(IntEnum):
+    """MAV_LANDED_STATE, as EXTENDED_SYS_STATE carries it."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Frame(IntEnum):
+    """MAV_FRAME values accepted by SET_POSITION_TARGET_LOCAL_NED."""
+
+    LOCAL_NED = 1
+    LOCAL_OFFSET_NED = 7
+    BODY_NED = 8
+    BODY_OFFSET_NED = 9
+
+
+# POSITION_TARGET_TYPEMASK bits
+IGNORE_POS = 0b000_000_111
+IGNORE_VEL = 0b000_111_000
+IGNORE_ACC = 0b111_000_000
+IGNORE_YAW = 1024
+IGNORE_YAW_RATE = 2048
+
+FORCE_MAGIC = 21196      # param2 of ARM_DISARM that forces it, as ArduPilot accepts
+ARMABLE_MODES = (Mode.STABILIZE, Mode.GUIDED, Mode.LOITER)
+
+
+# -- requests ---------------------------------------------------------------
+@dataclass(frozen=True)
+class Arm:
+    force: bool = False
+
+
+@dataclass(frozen=True)
+class Disarm:
+    force: bool = False
+
+
+@dataclass(frozen=True)
+class SetMode:
+    custom_mode: int
+
+
+@dataclass(frozen=True)
+class Takeoff:
+    altitude_m: float          # above home
+
+
+@dataclass(frozen=True)
+class Land:
+    pass
+
+
+Request = Arm | Disarm | SetMode | Takeoff | Land
+
+
+@dataclass(frozen=True)
+class PositionTarget:
+    """The fields of SET_POSITION_TARGET_LOCAL_NED the model uses (SI units, NED or FRD)."""
+
+    frame: int
+    type_mask: int
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw: float = 0.0
+    yaw_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """ArduCopter parameters the model honours (defaults: ArduCopter's, and the issue's observations)."""
+
+    takeoff_climb_mps: float = 1.0       # observed climb rate of a guided takeoff
+    spool_up_s: float = 0.8
+    guided_timeout_s: float = 3.0        # GUID_TIMEOUT
+    land_speed_mps: float = 0.5          # LAND_SPEED
+    land_speed_high_mps: float = 1.5     # WPNAV_SPEED_DN, above LAND_ALT_LOW
+    land_alt_low_m: float = 10.0         # LAND_ALT_LOW
+    rtl_alt_m: float = 15.0              # RTL_ALT
+    rtl_climb_mps: float = 2.5           # WPNAV_SPEED_UP
+    wp_speed_mps: float = 5.0            # WPNAV_SPEED (the airframe limits it further)
+    disarm_delay_s: float = 10.0         # DISARM_DELAY
+    land_detect_s: float = 1.0           # ArduCopter's land detector trigger time
+    pos_gain_per_s: float = 1.0          # position-hold P gain
+    yaw_gain_per_s: float = 2.0
+
+
+@dataclass
+class _Guided:
+    """What GUIDED is doing: a position target, a velocity target, or a takeoff."""
+
+    kind: str = "pos"                     # "pos", "vel", "posvel", "takeoff"
+    p_target: np.ndarray | None = None    # local NED
+    v_target: np.ndarray | None = None    # local NED
+    yaw_target: float | None = None
+    yaw_rate: float = 0.0
+    stamp: float = 0.0                    # when the last setpoint arrived
+    takeoff_start: float = 0.0
+
+
+class Autopilot:
+    """ArduCopter's rules over a `World`. `step(dt)` runs the controllers and the world."""
+
+    def __init__(self, world: World, config: AutopilotConfig | None = None):
+        self.world = world
+        self.config = config or AutopilotConfig()
+        self.mode = Mode.STABILIZE
+        self.armed = False
+        self.land_complete = True
+        self.home_local: np.ndarray | None = None
+        self.statustexts: list[tuple[int, str]] = []   # (MAV_SEVERITY, text), drained by the server
+        self.ignored_setpoints = 0
+        self._guided = _Guided()
+        self._hold_p: np.ndarray | None = None         # LOITER / BRAKE / LAND horizontal hold
+        self._rtl_phase = "climb"
+        self._contact_since: float | None = None
+        self._landed_since: float | None = None
+        self._pending: _Guided | None = None           # setpoint that takes over once a takeoff is airborne
+
+    # -- state the server reports ---------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(self.world.t * 1000.0)
+
+    @property
+    def landed_state(self) -> LandedState:
+        if self.armed and self.mode == Mode.GUIDED and self._guided.kind == "takeoff":
+            return LandedState.TAKEOFF
+        if self.land_complete:
+            return LandedState.ON_GROUND
+        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self._rtl_phase == "land"):
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def p_est(self) -> np.ndarray:
+        return np.array(self.world.sensors.ekf.p_local)
+
+    def yaw_est(self) -> float:
+        return self.world.sensors.attitude.yaw
+
+    def _say(self, severity: int, text: str) -> None:
+        self.statustexts.append((severity, text))
+
+    # -- commands ---------------------------------------------------------------
+    def command(self, request: Request) -> MavResult:
+        if isinstance(request, Arm):
+            return self._arm(request.force)
+        if isinstance(request, Disarm):
+            return self._disarm(request.force)
+        if isinstance(request, SetMode):
+            return self._set_mode(request.custom_mode)
+        if isinstance(request, Takeoff):
+            return self._takeoff(request.altitude_m)
+        if isinstance(request, Land):
+            return self._set_mode(Mode.LAND)
+        return MavResult.UNSUPPORTED
+
+    def _arm(self, force: bool) -> MavResult:
+        if self.armed:
+            return MavResult.ACCEPTED
+        if self.mode not in ARMABLE_MODES and not force:
+            self._say(3, f"Arm: Mode not armable ({self.mode.name})")
+            return MavResult.FAILED
+        self.armed = True
+        self.home_local = self.p_est()       # ArduCopter sets home where it arms
+        self._landed_since = self.t
+        if self.mode == Mode.GUIDED:
+            self._guided = _Guided(p_target=self.p_est(), stamp=self.t)
+        return MavResult.ACCEPTED
+
+    def _disarm(self, force: bool) -> MavResult:
+        if not self.armed:
+            return MavResult.ACCEPTED
+        if not self.land_complete and not force:
+            self._say(3, "Disarm: vehicle is flying")
+            return MavResult.FAILED
+        self._do_disarm("Disarming motors")
+        return MavResult.ACCEPTED
+
+    def _do_disarm(self, why: str) -> None:
+        self.armed = False
+        self.land_complete = True
+        self._say(6, why)
+
+    def _set_mode(self, custom_mode: int) -> MavResult:
+        try:
+            mode = Mode(custom_mode)
+        except ValueError:
+            self._say(3, f"Mode change failed: mode {custom_mode} not available")
+            return MavResult.FAILED
+        p = self.p_est()
+        if mode == Mode.GUIDED and self.mode != Mode.GUIDED:
+            self._guided = _Guided(p_target=p, stamp=self.t)
+        if mode in (Mode.LOITER, Mode.BRAKE, Mode.LAND):
+            self._hold_p = p.copy()
+        if mode == Mode.RTL:
+            if self.home_local is None and self.armed:
+                return MavResult.FAILED
+            self._rtl_phase = "climb"
+        self.mode = mode
+        return MavResult.ACCEPTED
+
+    def _takeoff(self, altitude_m: float) -> MavResult:
+        if self.mode != Mode.GUIDED or not self.armed or not self.land_complete or altitude_m <= 0:
+            return MavResult.FAILED
+        p = self.p_est()
+        target = p.copy()
+        target[2] = self.home_local[2] - altitude_m
+        self._guided = _Guided(kind="takeoff", p_target=target, stamp=self.t, takeoff_start=self.t)
+        return MavResult.ACCEPTED
+
+    def set_position_target(self, target: PositionTarget) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: honoured only in GUIDED, silently ignored otherwise."""
+        if self.mode != Mode.GUIDED or not self.armed:
+            self.ignored_setpoints += 1
+            return
+        g_prev = self._guided
+        if target.frame not in tuple(Frame):
+            # ArduCopter stops the vehicle on a frame it cannot use.
+            self._guided = _Guided(p_target=self.p_est(), stamp=self.t)
+            return
+        m = target.type_mask
+        use_pos = (m & IGNORE_POS) != IGNORE_POS
+        use_vel = (m & IGNORE_VEL) != IGNORE_VEL
+        body = target.frame in (Frame.BODY_NED, Frame.BODY_OFFSET_NED)
+        offset = target.frame != Frame.LOCAL_NED
+        yaw = self.yaw_est()
+
+        def to_local(vec: tuple[float, float, float]) -> np.ndarray:
+            v = np.array(vec, dtype=float)
+            if body:                      # body frames are rotated by yaw only
+                v[0], v[1] = level_to_world_xy(v[0], v[1], yaw)
+            return v
+
+        g = _Guided(stamp=self.t)
+        if use_pos:
+            g.p_target = to_local(target.position) + (self.p_est() if offset else 0.0)
+        if use_vel:
+            g.v_target = to_local(target.velocity)
+        g.kind = "posvel" if use_pos and use_vel else "pos" if use_pos else "vel" if use_vel else "pos"
+        if not use_pos and not use_vel:   # acceleration-only: not modelled, stop safely
+            g.p_target = self.p_est()
+        if not m & IGNORE_YAW:
+            g.yaw_target = wrap_pi(target.yaw + (yaw if body else 0.0))
+        elif not m & IGNORE_YAW_RATE:
+            g.yaw_rate = target.yaw_rate
+        if g_prev.kind == "takeoff" and self.land_complete:
+            # Still spooling up on the deck: the takeoff goes on and the newest
+            # setpoint takes over once airborne.
+            self._pending = g
+            return
+        self._guided = g
+
+    # -- control loop ---------------------------------------------------------------
+    def step(self, dt: float) -> None:
+        cmd = self._control(dt)
+        self.world.step(dt, cmd, self.armed)
+        self._land_detector()
+
+    def _land_detector(self) -> None:
+        w = self.world
+        if not self.armed:
+            self.land_complete = True
+            return
+        if w.contact is None:
+            self._contact_since = None
+            if self.land_complete and self._guided.kind != "takeoff":
+                self.land_complete = False      # bounced or pushed off: flying again
+            return
+        if self._contact_since is None:
+            self._contact_since = w.t
+        if not self.land_complete and w.t - self._contact_since >= self.config.land_detect_s:
+            self.land_complete = True
+            self._landed_since = w.t
+        if self.land_complete:
+            if self.mode in (Mode.LAND, Mode.RTL):
+                self._do_disarm("Disarming motors: landed")
+            elif self._guided.kind != "takeoff" and w.t - (self._landed_since or w.t) >= self.config.disarm_delay_s:
+                self._do_disarm("Disarming motors: auto disarm")
+
+    def _control(self, dt: float) -> VehicleCommand:
+        if not self.armed:
+            return VehicleCommand()
+        if self.mode == Mode.GUIDED:
+            v, yaw_rate = self._guided_control(dt)
+        elif self.mode in (Mode.LOITER, Mode.BRAKE):
+            v, yaw_rate = self._hold(self._hold_p), 0.0
+        elif self.mode == Mode.LAND:
+            v, yaw_rate = self._land_control(), 0.0
+        elif self.mode == Mode.RTL:
+            v, yaw_rate = self._rtl_control(), 0.0
+        else:
+            v, yaw_rate = self._stabilize_control(), 0.0
+        if self.land_complete and not (self.mode == Mode.GUIDED and self._guided.kind == "takeoff"):
+            # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
+            return VehicleCommand(motors_on=True)
+        return VehicleCommand(tuple(v), yaw_rate, motors_on=True)
+
+    def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:
+        c = self.config
+        v = c.pos_gain_per_s * (p_target - self.p_est())
+        if v_ff is not None:
+            v = v + v_ff
+        limit = max_xy or c.wp_speed_mps
+        n = math.hypot(v[0], v[1])
+        if n > limit:
+            v[:2] *= limit / n
+        v[2] = min(max(v[2], -c.rtl_climb_mps), c.land_speed_high_mps)
+        return v
+
+    def _guided_control(self, dt: float) -> tuple[np.ndarray, float]:
+        c, g = self.config, self._guided
+        if g.kind == "takeoff":
+            if self._pending is not None and not self.land_complete:
+                self._guided, self._pending = self._pending, None
+                return self._guided_control(dt)
+            if self.t - g.takeoff_start < c.spool_up_s:
+                return np.zeros(3), 0.0
+            self.land_complete = False
+            p = self.p_est()
+            dz = g.p_target[2] - p[2]
+            if abs(dz) < 0.05:
+                self._guided = _Guided(p_target=g.p_target, stamp=self.t)
+            v = self._hold(g.p_target)
+            v[2] = -min(c.takeoff_climb_mps, max(0.0, -dz * c.pos_gain_per_s)) if dz < 0 else 0.0
+            return v, 0.0
+        self._pending = None
+        timed_out = g.kind in ("vel", "posvel") and self.t - g.stamp > c.guided_timeout_s
+        if timed_out:
+            v = np.zeros(3)            # GUID_TIMEOUT: the velocity target is zeroed
+            yaw_rate = 0.0
+        else:
+            if g.kind == "vel":
+                v = g.v_target.copy()
+            elif g.kind == "posvel":
+                g.p_target = g.p_target + g.v_target * dt   # the target moves with its velocity
+                v = self._hold(g.p_target, g.v_target)
+            else:
+                v = self._hold(g.p_target)
+            yaw_rate = g.yaw_rate
+        if g.yaw_target is not None:
+            yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
+        return v, yaw_rate
+
+    def _height_above_surface(self) -> float:
+        r = self.world.sensors.range
+        if r is not None and r.in_range:
+            return r.distance_m
+        return self.home_local[2] - self.p_est()[2] if self.home_local is not None else 0.0
+
+    def _descent(self) -> float:
+        c = self.config
+        return c.land_speed_high_mps if self._height_above_surface() > c.land_alt_low_m else c.land_speed_mps
+
+    def _land_control(self) -> np.ndarray:
+        target = self._hold_p.copy()
+        target[2] = self.p_est()[2]
+        v = self._hold(target)
+        v[2] = self._descent()
+        return v
+
+    def _rtl_control(self) -> np.ndarray:
+        c, p, home = self.config, self.p_est(), self.home_local
+        if self._rtl_phase == "climb":
+            z_target = min(p[2], home[2] - c.rtl_alt_m)
+            target = np.array([p[0], p[1], z_target])
+            if abs(p[2] - z_target) < 0.2:
+                self._rtl_phase = "return"
+            return self._hold(target)
+        if self._rtl_phase == "return":
+            target = np.array([home[0], home[1], p[2]])
+            if math.hypot(home[0] - p[0], home[1] - p[1]) < 0.5:
+                self._rtl_phase = "land"
+                self._hold_p = target
+            return self._hold(target)
+        return self._land_control()
+
+    def _stabilize_control(self) -> np.ndarray:
+        # No RC in the loop: the throttle stick sits at its minimum, so the
+        # vehicle sinks fast and coasts horizontally, as a real one would.
+        v = self.world.truth.v_world.copy()
+        v[2] = self.world.config.vehicle.vmax_z_mps
+        return v

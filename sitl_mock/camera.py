@@ -1,0 +1,392 @@
+"""Downward camera: a pinhole renderer fixed to the drone's body.
+
+Conventions
+-----------
+* Camera frame: x right in the image, y down in the image, z along the optical
+  axis (see ``frames.R_BODY_CAM_DOWN``). The camera sits at ``mount_body_m`` in
+  body FRD, so p_world_cam = p_world_body + R_wb @ mount and
+  R_world_cam = R_wb @ R_BODY_CAM_DOWN.
+* Pixel coordinates follow OpenCV: (u, v) = (column, row), and the integer
+  coordinate (u, v) is the *centre* of pixel ``img[v, u]``.
+* Intrinsics: fx = fy = (width / 2) / tan(hfov / 2), cx = width / 2,
+  cy = height / 2. The principal point is therefore half a pixel right of and
+  below the geometric image centre ((width - 1) / 2); that is the convention the
+  companion's intrinsics must use too, and it is what ``project`` returns.
+* Ground texture: level-0 texture pixel (tx, ty) covers the ground point
+  north = -ty * m_per_px, east = tx * m_per_px (a north-up map), repeated with
+  a period of texture_size_px * m_per_px metres in both directions.
+
+A frame is drawn back to front: ground (texture warped with the ground-plane
+homography), optional distractor lying on the ground, the visible faces of the
+platform box, then the sensor model (light gain, motion blur, pixel noise).
+Everything is computed from the arguments and the seed; no clocks or I/O.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .frames import R_BODY_CAM_DOWN, rot_world_body
+from .platform import PlatformConfig, PlatformPose
+
+GROUND_TEXTURES = ("grass", "asphalt")
+
+_SKY_BGR = (215, 190, 170)
+_SIDE_SHADE = 0.7  # box sides face away from the (overhead) light
+_INTERIOR_SHADE = 0.35  # inside the box: only light leaking through the walls
+_NEAR_M = 1e-3  # near clip plane; anything closer is treated as behind the camera
+_MIN_CLEARANCE_M = 1e-3  # a camera closer than this to the ground sees nothing
+_CLIP_MARGIN_PX = 2.0  # keep polygons a little beyond the image so AA edges stay outside
+_SUBPIXEL_SHIFT = 4  # polygon vertices are passed to OpenCV in 1/16 px
+_MIP_LEVELS = 4
+_NOISE_BANK_SIZE = 4
+_NOISE_PAD_PX = 32  # bank images are larger than a frame; each frame uses a random crop
+
+
+@dataclass(frozen=True)
+class GroundDistractor:
+    """A flat coloured square lying on the ground, e.g. a red tarp to tempt the deck detector."""
+
+    north_m: float
+    east_m: float
+    size_m: float = 1.0
+    yaw_rad: float = 0.0
+    color_bgr: tuple[int, int, int] = (40, 40, 190)
+
+    def corners_world(self) -> np.ndarray:
+        """4x3 corners in world NED, on the ground plane."""
+        pose = PlatformPose(self.north_m, self.east_m, self.yaw_rad, height_m=0.0)
+        return pose.corners_world(self.size_m)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Image geometry, timing and sensor model of the downward camera (AR.Drone bottom camera-like)."""
+
+    width: int = 640
+    height: int = 480
+    hfov_deg: float = 100.0
+    rate_hz: float = 60.0
+    mount_body_m: tuple[float, float, float] = (0.15, 0.0, 0.0)
+    latency_s: float = 0.03  # capture-to-delivery delay, applied by the frame stream / world
+    noise_std: float = 4.0  # per-channel Gaussian pixel noise, 8-bit units
+    ground_texture: str = "grass"
+    texture_m_per_px: float = 0.01
+    texture_size_px: int = 2048  # one tile: 20.48 m at 1 cm/px, wider than a 5 m-high view
+    distractor: GroundDistractor | None = None
+    light_gain: float = 1.0
+    motion_blur_px: float = 0.0  # blur streak length; 0 disables it
+    motion_blur_angle_deg: float = 0.0  # streak direction from image +x towards image +y
+
+    def __post_init__(self) -> None:
+        if self.ground_texture not in GROUND_TEXTURES:
+            raise ValueError(f"ground_texture must be one of {GROUND_TEXTURES}, got {self.ground_texture!r}")
+        if self.texture_size_px <= 0 or self.texture_size_px % 512:
+            # The noise octaves use cells of up to 512 px and must tile exactly.
+            raise ValueError("texture_size_px must be a positive multiple of 512")
+
+    @property
+    def focal_px(self) -> float:
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    def intrinsics(self) -> np.ndarray:
+        """3x3 pinhole matrix K (fx = fy, cx = width / 2, cy = height / 2)."""
+        f = self.focal_px
+        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------
+# Procedural ground texture
+
+
+def _tileable_noise(rng: np.random.Generator, size_px: int, cell_px: int) -> np.ndarray:
+    """Value noise with features of about cell_px, periodic over size_px (float32, ~[0, 1])."""
+    cells = size_px // cell_px
+    grid = rng.random((cells, cells), dtype=np.float32)
+    if cell_px == 1:
+        return grid
+    # Wrap-pad the grid so the interpolation at the seams sees the opposite edge;
+    # cropping whole cells back off keeps the result exactly periodic.
+    pad = 2
+    padded = np.pad(grid, pad, mode="wrap")
+    n = (cells + 2 * pad) * cell_px
+    up = cv2.resize(padded, (n, n), interpolation=cv2.INTER_CUBIC)
+    o = pad * cell_px
+    return up[o : o + size_px, o : o + size_px]
+
+
+def _fbm(rng: np.random.Generator, size_px: int, cells_px: tuple[int, ...]) -> np.ndarray:
+    """Sum of noise octaves (amplitude proportional to feature size), normalised to zero mean, unit std."""
+    acc = np.zeros((size_px, size_px), np.float32)
+    for cell in cells_px:
+        acc += math.sqrt(cell) * _tileable_noise(rng, size_px, cell)
+    return (acc - acc.mean()) / acc.std()
+
+
+def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def make_ground_texture(name: str, size_px: int, rng: np.random.Generator) -> np.ndarray:
+    """A tileable size_px x size_px BGR8 ground texture with structure from metres down to single pixels."""
+    patches = _fbm(rng, size_px, (512, 256, 128))  # 1-5 m: bare patches / stains
+    clumps = _fbm(rng, size_px, (64, 32, 16))  # 15-60 cm: tufts, cracks
+    grain = _fbm(rng, size_px, (8, 4, 2, 1))  # 1-8 cm: blades, gravel
+    if name == "grass":
+        grass_bgr = np.array([38, 105, 62], np.float32)
+        dirt_bgr = np.array([62, 92, 112], np.float32)  # dry, yellowish brown: hue well away from the deck's red
+        dirt = _smoothstep(0.9, 1.7, patches + 0.3 * clumps)[..., None]
+        base = grass_bgr * (1.0 - dirt) + dirt_bgr * dirt
+        lum = 1.0 + 0.10 * patches + 0.18 * clumps + 0.16 * grain
+    elif name == "asphalt":
+        base = np.broadcast_to(np.array([96, 92, 90], np.float32), (size_px, size_px, 3))
+        lum = 1.0 + 0.08 * patches + 0.10 * clumps + 0.14 * grain
+    else:
+        raise ValueError(f"unknown ground texture {name!r}")
+    return np.clip(base * lum[..., None], 0, 255).astype(np.uint8)
+
+
+def _mip_pyramid(texture: np.ndarray) -> list[np.ndarray]:
+    # Exact 2x2 box averages (INTER_AREA at factor 2) never mix opposite edges,
+    # so every level stays tileable.
+    levels = [texture]
+    for _ in range(_MIP_LEVELS - 1):
+        n = levels[-1].shape[0] // 2
+        levels.append(cv2.resize(levels[-1], (n, n), interpolation=cv2.INTER_AREA))
+    return levels
+
+
+# --------------------------------------------------------------------------
+# Geometry helpers
+
+
+def _clip_convex(poly: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """Keep the part of a convex polygon (N x d points) where plane[:d] . p + plane[d] >= 0."""
+    if len(poly) == 0:
+        return poly
+    dist = poly @ plane[:-1] + plane[-1]
+    out = []
+    n = len(poly)
+    for i in range(n):
+        j = (i + 1) % n
+        if dist[i] >= 0.0:
+            out.append(poly[i])
+        if (dist[i] >= 0.0) != (dist[j] >= 0.0):
+            out.append(poly[i] + (poly[j] - poly[i]) * (dist[i] / (dist[i] - dist[j])))
+    return np.array(out, dtype=float).reshape(-1, poly.shape[1])
+
+
+def _shade(color_bgr: tuple[int, int, int], gain: float) -> tuple[int, int, int]:
+    return tuple(int(round(c * gain)) for c in color_bgr)
+
+
+def _motion_blur_kernel(length_px: float, angle_deg: float) -> np.ndarray:
+    """Normalised line kernel of the given length and direction."""
+    half = int(math.ceil(length_px / 2.0))
+    k = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
+    a = math.radians(angle_deg)
+    dx, dy = 0.5 * length_px * math.cos(a), 0.5 * length_px * math.sin(a)
+    s = 1 << _SUBPIXEL_SHIFT
+    p0 = (int(round((half - dx) * s)), int(round((half - dy) * s)))
+    p1 = (int(round((half + dx) * s)), int(round((half + dy) * s)))
+    cv2.line(k, p0, p1, 1.0, thickness=1, lineType=cv2.LINE_AA, shift=_SUBPIXEL_SHIFT)
+    return k / k.sum()
+
+
+# --------------------------------------------------------------------------
+# Camera
+
+
+class DownwardCamera:
+    """Renders what the body-fixed downward camera sees of the ground and the platform box."""
+
+    def __init__(self, config: CameraConfig = CameraConfig(), platform: PlatformConfig = PlatformConfig(), seed: int = 0):
+        self.config = config
+        self.platform = platform
+        self._K = config.intrinsics()
+        self._mount_body = np.asarray(config.mount_body_m, dtype=float)
+        # Separate streams so e.g. a change in the noise bank never changes the ground.
+        tex_seed, noise_seed, frame_seed = np.random.SeedSequence(seed).spawn(3)
+        texture = make_ground_texture(config.ground_texture, config.texture_size_px, np.random.default_rng(tex_seed))
+        self._mips = _mip_pyramid(texture)
+        self._noise_pos, self._noise_neg = self._make_noise_bank(np.random.default_rng(noise_seed))
+        self._frame_rng = np.random.default_rng(frame_seed)
+        self._blur_kernel = (
+            _motion_blur_kernel(config.motion_blur_px, config.motion_blur_angle_deg) if config.motion_blur_px > 0 else None
+        )
+        self._frustum = self._frustum_planes()
+
+    @property
+    def ground_texture_bgr(self) -> np.ndarray:
+        """The full-resolution ground tile (see module docstring for its mapping to the ground)."""
+        return self._mips[0]
+
+    # ---- geometry -------------------------------------------------------
+
+    def camera_pose(self, p_world_body, roll: float, pitch: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """(p_world_cam, R_world_cam) for a body pose; v_world = R_world_cam @ v_cam."""
+        R_wb = rot_world_body(roll, pitch, yaw)
+        p_world_cam = np.asarray(p_world_body, dtype=float) + R_wb @ self._mount_body
+        return p_world_cam, R_wb @ R_BODY_CAM_DOWN
+
+    def project(self, p_world_point, p_world_body, roll: float, pitch: float, yaw: float) -> tuple[float, float] | None:
+        """Pixel (u, v) of a world point, or None if it is not in front of the camera.
+
+        Points in front of the camera but outside the image still get (u, v).
+        """
+        p_world_cam, R_world_cam = self.camera_pose(p_world_body, roll, pitch, yaw)
+        p_cam = R_world_cam.T @ (np.asarray(p_world_point, dtype=float) - p_world_cam)
+        if p_cam[2] <= _NEAR_M:
+            return None
+        uvw = self._K @ p_cam
+        return float(uvw[0] / uvw[2]), float(uvw[1] / uvw[2])
+
+    def ground_homography(self, p_world_body, roll: float, pitch: float, yaw: float) -> np.ndarray:
+        """3x3 H mapping a ground point (north, east, 1) to homogeneous pixel coordinates."""
+        return self._ground_homography(*self.camera_pose(p_world_body, roll, pitch, yaw))
+
+    def _ground_homography(self, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
+        # For p = (n, e, 0): p_cam = R_cw @ p + t = n * R_cw[:, 0] + e * R_cw[:, 1] + t.
+        R_cw = R_world_cam.T
+        t = -R_cw @ p_world_cam
+        return self._K @ np.column_stack((R_cw[:, 0], R_cw[:, 1], t))
+
+    def _frustum_planes(self) -> list[np.ndarray]:
+        """Half-spaces (a, b, c, d): a x + b y + c z + d >= 0 in camera coordinates, for the image plus a margin."""
+        c = self.config
+        f, cx, cy, m = self.config.focal_px, c.width / 2.0, c.height / 2.0, _CLIP_MARGIN_PX
+        return [
+            np.array([0.0, 0.0, 1.0, -_NEAR_M]),
+            np.array([f, 0.0, cx + m, 0.0]),  # u >= -m
+            np.array([-f, 0.0, c.width - 1 + m - cx, 0.0]),  # u <= width - 1 + m
+            np.array([0.0, f, cy + m, 0.0]),  # v >= -m
+            np.array([0.0, -f, c.height - 1 + m - cy, 0.0]),  # v <= height - 1 + m
+        ]
+
+    # ---- rendering ------------------------------------------------------
+
+    def render(self, p_world_body, roll: float, pitch: float, yaw: float, platform_pose: PlatformPose) -> np.ndarray:
+        """H x W x 3 BGR8 image seen from the body pose; advances the noise RNG by one frame."""
+        c = self.config
+        p_world_cam, R_world_cam = self.camera_pose(p_world_body, roll, pitch, yaw)
+        frame = np.empty((c.height, c.width, 3), np.uint8)
+        cam_z = p_world_cam[2]
+        inside_box = -platform_pose.height_m < cam_z and platform_pose.contains(
+            p_world_cam[0], p_world_cam[1], self.platform.size_m
+        )
+        if cam_z > -_MIN_CLEARANCE_M:
+            frame[:] = 0  # in (or under) the ground
+        elif inside_box:
+            frame[:] = _shade(self.platform.color_bgr, _INTERIOR_SHADE)
+        else:
+            self._draw_ground(frame, p_world_cam, R_world_cam)
+            if c.distractor is not None:
+                d = c.distractor
+                self._fill_world_polygon(frame, d.corners_world(), d.color_bgr, p_world_cam, R_world_cam)
+            self._draw_box(frame, p_world_cam, R_world_cam, platform_pose)
+        return self._apply_sensor(frame)
+
+    def _draw_ground(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
+        c = self.config
+        height_agl_m = -p_world_cam[2]
+        # Pick the mip level whose texel is closest to the footprint of an image
+        # pixel at nadir, so the warp neither aliases at altitude nor blurs low down.
+        texel_per_px = height_agl_m / (c.focal_px * c.texture_m_per_px)
+        level = int(np.clip(round(math.log2(max(texel_per_px, 1e-9))), 0, _MIP_LEVELS - 1))
+        texture = self._mips[level]
+        # Express the ground relative to the tile corner nearest below the camera:
+        # OpenCV's warp stores source coordinates as int16, so absolute texture
+        # coordinates far from the origin would saturate.
+        period_m = c.texture_size_px * c.texture_m_per_px
+        n0 = math.floor(p_world_cam[0] / period_m) * period_m
+        e0 = math.floor(p_world_cam[1] / period_m) * period_m
+        # Level-k texel (x, y) has its centre at level-0 coordinate 2^k x + (2^k - 1) / 2.
+        s = c.texture_m_per_px
+        k = 2.0**level
+        o = (k - 1.0) / 2.0
+        world_from_texel = np.array([[0.0, -s * k, n0 - s * o], [s * k, 0.0, e0 + s * o], [0.0, 0.0, 1.0]])
+        img_from_texel = self._ground_homography(p_world_cam, R_world_cam) @ world_from_texel
+        cv2.warpPerspective(
+            texture,
+            np.linalg.inv(img_from_texel),
+            (c.width, c.height),
+            dst=frame,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_WRAP,
+        )
+        self._draw_sky(frame, R_world_cam)
+
+    def _draw_sky(self, frame: np.ndarray, R_world_cam: np.ndarray) -> None:
+        """Paint pixels whose ray does not go down (the warp maps them to ground behind the camera)."""
+        c = self.config
+        # World-down component of the ray through (u, v): R_wc[2] . K^-1 (u, v, 1) = l . (u, v, 1).
+        l = np.linalg.inv(self._K).T @ R_world_cam[2]
+        x0, y0, x1, y1 = -0.5, -0.5, c.width - 0.5, c.height - 0.5
+        rect = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+        sky = _clip_convex(rect, -l)
+        if len(sky) >= 3:
+            self._fill_image_polygon(frame, sky, _SKY_BGR)
+
+    def _draw_box(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray, pose: PlatformPose) -> None:
+        top = pose.corners_world(self.platform.size_m)
+        bottom = top.copy()
+        bottom[:, 2] = 0.0
+        centre = pose.p_world_top
+        side_bgr = _shade(self.platform.color_bgr, _SIDE_SHADE)
+        # Faces of a convex box seen from outside never overlap, so draw order among them is irrelevant.
+        for i in range(4):
+            j = (i + 1) % 4
+            mid = 0.5 * (top[i] + top[j])
+            outward = mid[:2] - centre[:2]
+            if outward @ (p_world_cam[:2] - mid[:2]) > 0.0:
+                self._fill_world_polygon(frame, np.array([top[i], top[j], bottom[j], bottom[i]]), side_bgr, p_world_cam, R_world_cam)
+        if p_world_cam[2] < -pose.height_m:
+            self._fill_world_polygon(frame, top, self.platform.color_bgr, p_world_cam, R_world_cam)
+
+    def _fill_world_polygon(self, frame, poly_world: np.ndarray, color_bgr, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
+        """Fill a convex planar world polygon, clipped to the view frustum first (corners may be behind the camera)."""
+        poly_cam = (poly_world - p_world_cam) @ R_world_cam  # rows: R_cw @ (p - c)
+        for plane in self._frustum:
+            poly_cam = _clip_convex(poly_cam, plane)
+        if len(poly_cam) < 3:
+            return
+        uvw = poly_cam @ self._K.T
+        self._fill_image_polygon(frame, uvw[:, :2] / uvw[:, 2:3], color_bgr)
+
+    @staticmethod
+    def _fill_image_polygon(frame: np.ndarray, uv: np.ndarray, color_bgr) -> None:
+        pts = np.round(uv * (1 << _SUBPIXEL_SHIFT)).astype(np.int32)
+        cv2.fillConvexPoly(frame, pts, color_bgr, lineType=cv2.LINE_AA, shift=_SUBPIXEL_SHIFT)
+
+    # ---- sensor ---------------------------------------------------------
+
+    def _make_noise_bank(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Precomputed Gaussian noise split into positive and negative uint8 parts.
+
+        Per pixel one of the two is zero, so saturating add-then-subtract equals
+        clip(frame + noise); both are single fast OpenCV passes.
+        """
+        c = self.config
+        shape = (_NOISE_BANK_SIZE, c.height + _NOISE_PAD_PX, c.width + _NOISE_PAD_PX, 3)
+        noise = np.round(rng.standard_normal(shape, dtype=np.float32) * c.noise_std)
+        return np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8)
+
+    def _apply_sensor(self, frame: np.ndarray) -> np.ndarray:
+        # Order follows the physics: light scales the scene, blur happens during the
+        # exposure, and sensor noise is added on readout (so it is neither scaled nor blurred).
+        c = self.config
+        if c.light_gain != 1.0:
+            cv2.convertScaleAbs(frame, dst=frame, alpha=c.light_gain)
+        if self._blur_kernel is not None:
+            frame = cv2.filter2D(frame, -1, self._blur_kernel, borderType=cv2.BORDER_REFLECT)
+        if c.noise_std > 0.0:
+            i = int(self._frame_rng.integers(_NOISE_BANK_SIZE))
+            dy, dx = (int(v) for v in self._frame_rng.integers(_NOISE_PAD_PX + 1, size=2))
+            window = np.s_[i, dy : dy + c.height, dx : dx + c.width]
+            cv2.add(frame, self._noise_pos[window], dst=frame)
+            cv2.subtract(frame, self._noise_neg[window], dst=frame)
+        return frame
