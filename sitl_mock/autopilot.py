@@ -328,7 +328,7 @@ class Autopilot:
         if self.land_complete:
             if self.mode in (Mode.LAND, Mode.RTL):
                 self._do_disarm("Disarming motors: landed")
-            elif self._guided.kind != "takeoff" and w.t - (self._landed_since or w.t) >= self.config.disarm_delay_s:
+            elif self._guided.kind != "takeoff" and w.t - self._landed_since >= self.config.disarm_delay_s:
                 self._do_disarm("Disarming motors: auto disarm")
 
     def _control(self, dt: float) -> VehicleCommand:

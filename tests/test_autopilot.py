@@ -1,0 +1,215 @@
+"""ArduCopter's rules, as the model reproduces them (driven directly, no sockets)."""
+import math
+
+import numpy as np
+import pytest
+
+from sitl_mock.autopilot import (
+    FORCE_MAGIC, Arm, Autopilot, Disarm, Frame, Land, LandedState, MavResult, Mode,
+    PositionTarget, SetMode, Takeoff,
+)
+from sitl_mock.ugv import UgvConfig
+from sitl_mock.world import World, WorldConfig
+
+DT = 1 / 120
+VEL_ONLY = 0b0000_1101_1100_0111        # ignore position, acceleration, yaw, yaw rate
+VEL_YAW_RATE = 0b0000_0101_1100_0111    # velocity + yaw rate
+
+
+def make(trajectory: str = "stationary", **ugv) -> Autopilot:
+    return Autopilot(World(WorldConfig(ugv=UgvConfig(trajectory=trajectory, **ugv))))
+
+
+def run(ap: Autopilot, seconds: float, setpoint: PositionTarget | None = None, rate_hz: float = 10.0) -> None:
+    every = max(1, int(round(1 / (rate_hz * DT))))
+    for i in range(int(round(seconds / DT))):
+        if setpoint is not None and i % every == 0:
+            ap.set_position_target(setpoint)
+        ap.step(DT)
+
+
+def airborne(ap: Autopilot, alt: float = 4.0) -> Autopilot:
+    assert ap.command(SetMode(Mode.GUIDED)) == MavResult.ACCEPTED
+    assert ap.command(Arm()) == MavResult.ACCEPTED
+    assert ap.command(Takeoff(alt)) == MavResult.ACCEPTED
+    run(ap, alt / 1.0 + 3.0)
+    return ap
+
+
+def vel(n: float, e: float = 0.0, d: float = 0.0, frame: Frame = Frame.LOCAL_NED) -> PositionTarget:
+    return PositionTarget(frame, VEL_ONLY, velocity=(n, e, d))
+
+
+def test_takeoff_climbs_to_altitude_above_home_at_about_1_mps():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED)); ap.command(Arm()); ap.command(Takeoff(4.0))
+    run(ap, 3.0)
+    assert ap.landed_state == LandedState.TAKEOFF
+    climbed = -ap.world.truth.p_world[2] - 0.5
+    assert 1.5 < climbed < 2.5                            # ~1 m/s after a short spool-up
+    run(ap, 5.0)
+    assert ap.landed_state == LandedState.IN_AIR
+    assert -ap.world.truth.p_world[2] == pytest.approx(4.5, abs=0.15)   # 4 m above home on the 0.5 m deck
+
+
+def test_takeoff_holds_world_position_while_the_deck_drives_away():
+    ap = make("linear", v_mps=0.5, drift_std_mps=0.0)
+    airborne(ap)
+    assert abs(ap.world.truth.p_world[0]) < 0.3
+    assert ap.world.deck_pose().north > 3.0
+
+
+@pytest.mark.parametrize("mode", [Mode.STABILIZE, Mode.LOITER])
+def test_takeoff_fails_outside_guided(mode):
+    ap = make()
+    ap.command(SetMode(mode)); ap.command(Arm())
+    assert ap.command(Takeoff(4.0)) == MavResult.FAILED
+
+
+def test_takeoff_fails_disarmed_and_in_flight():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED))
+    assert ap.command(Takeoff(4.0)) == MavResult.FAILED
+    airborne(ap)
+    assert ap.command(Takeoff(6.0)) == MavResult.FAILED
+
+
+def test_velocity_moves_the_vehicle_at_the_commanded_speed():
+    ap = airborne(make())
+    x0 = ap.world.truth.p_world[0]
+    run(ap, 10.0, vel(0.5))
+    assert ap.world.truth.p_world[0] - x0 == pytest.approx(5.0, abs=0.35)
+
+
+def test_body_frame_velocity_is_rotated_by_yaw_only():
+    ap = airborne(make())
+    yaw_only = 0b0000_1001_1111_1111                  # ignore position, velocity, acceleration, yaw rate
+    run(ap, 4.0, PositionTarget(Frame.LOCAL_NED, yaw_only, yaw=math.pi / 2))
+    assert ap.world.truth.yaw == pytest.approx(math.pi / 2, abs=0.05)
+    p0 = ap.world.truth.p_world.copy()
+    run(ap, 5.0, vel(1.0, frame=Frame.BODY_NED))       # forward = east now
+    d = ap.world.truth.p_world - p0
+    assert d[1] > 3.5 and abs(d[0]) < 0.5
+
+
+def test_velocity_during_takeoff_climb_takes_over_at_once():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED)); ap.command(Arm()); ap.command(Takeoff(10.0))
+    run(ap, 2.5)
+    run(ap, 2.0, vel(0.5, 0.0, 0.0))
+    assert ap.landed_state == LandedState.IN_AIR
+    assert ap.world.truth.v_world[0] == pytest.approx(0.5, abs=0.1)
+    assert abs(ap.world.truth.v_world[2]) < 0.1          # the climb stopped too
+
+
+def test_upward_velocity_does_not_lift_a_landed_vehicle():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED)); ap.command(Arm())
+    run(ap, 3.0, vel(0.0, 0.0, -1.0))
+    assert ap.world.contact == "deck"
+    assert ap.landed_state == LandedState.ON_GROUND
+
+
+def test_setpoint_timeout_stops_the_vehicle():
+    ap = airborne(make())
+    run(ap, 3.0, vel(1.0))
+    ap.set_position_target(vel(1.0))
+    run(ap, 2.5)
+    assert ap.world.truth.v_world[0] > 0.9              # within GUID_TIMEOUT it keeps going
+    run(ap, 2.5)
+    assert abs(ap.world.truth.v_world[0]) < 0.05         # then it stops
+
+
+def test_setpoints_are_ignored_outside_guided():
+    ap = airborne(make())
+    ap.command(SetMode(Mode.LOITER))
+    p0 = ap.world.truth.p_world.copy()
+    run(ap, 5.0, vel(1.0))
+    assert np.linalg.norm(ap.world.truth.p_world - p0) < 0.2
+    assert ap.ignored_setpoints > 0
+
+
+def test_guided_velocity_descent_touches_down_armed_then_disarm_is_accepted():
+    ap = airborne(make())
+    assert ap.command(Disarm()) == MavResult.FAILED       # flying
+    run(ap, 10.0, vel(0.0, 0.0, 0.5))
+    assert ap.landed_state == LandedState.ON_GROUND
+    assert ap.armed
+    assert ap.command(Disarm()) == MavResult.ACCEPTED
+    assert not ap.armed
+
+
+def test_landed_in_guided_auto_disarms_after_the_delay():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED)); ap.command(Arm())
+    run(ap, 9.0)
+    assert ap.armed
+    run(ap, 1.5)
+    assert not ap.armed
+
+
+def test_land_mode_comes_down_and_disarms():
+    ap = airborne(make())
+    assert ap.command(Land()) == MavResult.ACCEPTED
+    assert ap.mode == Mode.LAND
+    run(ap, 3.0)
+    assert ap.landed_state == LandedState.LANDING
+    run(ap, 10.0)
+    assert ap.landed_state == LandedState.ON_GROUND and not ap.armed
+
+
+def test_rtl_goes_home_where_it_armed_not_where_the_deck_is():
+    ap = make("linear", v_mps=0.5, drift_std_mps=0.0)
+    airborne(ap)
+    run(ap, 20.0, vel(0.5))
+    assert ap.command(SetMode(Mode.RTL)) == MavResult.ACCEPTED
+    run(ap, 80.0)
+    p = ap.world.truth.p_world
+    assert not ap.armed
+    assert math.hypot(p[0], p[1]) < 1.0                  # home
+    assert ap.world.deck_pose().north > 40.0             # the deck is long gone
+    assert ap.world.touchdowns[-1].surface == "ground"
+
+
+def test_arming_refused_in_modes_that_do_not_allow_it():
+    ap = make()
+    ap.command(SetMode(Mode.LAND))
+    assert ap.command(Arm()) == MavResult.FAILED
+    assert ap.command(Arm(force=True)) == MavResult.ACCEPTED
+
+
+def test_unknown_mode_fails():
+    ap = make()
+    assert ap.command(SetMode(99)) == MavResult.FAILED
+    assert ap.mode == Mode.STABILIZE
+
+
+def test_forced_disarm_in_flight_drops_the_vehicle():
+    ap = airborne(make())
+    assert ap.command(Disarm(force=True)) == MavResult.ACCEPTED
+    run(ap, 2.0)
+    assert ap.world.touchdowns[-1].crashed
+
+
+def test_unsupported_frame_stops_the_vehicle():
+    ap = airborne(make())
+    run(ap, 3.0, vel(1.0))
+    run(ap, 3.0, PositionTarget(frame=3, type_mask=VEL_ONLY, velocity=(1.0, 0, 0)))  # GLOBAL_RELATIVE_ALT
+    assert abs(ap.world.truth.v_world[0]) < 0.1
+
+
+def test_velocity_with_yaw_rate_turns():
+    ap = airborne(make())
+    y0 = ap.world.truth.yaw
+    run(ap, 2.0, PositionTarget(Frame.BODY_NED, VEL_YAW_RATE, velocity=(0, 0, 0), yaw_rate=0.5))
+    assert ap.world.truth.yaw - y0 == pytest.approx(1.0, abs=0.15)
+
+
+def test_position_target_in_local_offset_frame():
+    ap = airborne(make())
+    p0 = ap.p_est()
+    run(ap, 0.1)
+    ap.set_position_target(PositionTarget(Frame.LOCAL_OFFSET_NED, 0b0000_1101_1111_1000, position=(3.0, -2.0, 0.0)))
+    run(ap, 10.0)
+    d = ap.world.truth.p_world - ap.world.sensors.ekf_origin_world - p0
+    assert d[0] == pytest.approx(3.0, abs=0.3) and d[1] == pytest.approx(-2.0, abs=0.3)
