@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,10 @@ def _is_number(value: object) -> bool:
 
 
 def _coerce(hint: object, value: object, where: str):
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):   # X | None
+        if value is None:
+            return None
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, where)
     origin = typing.get_origin(hint)

@@ -1,0 +1,6 @@
+# The paper's demanding life-long condition (Table 2): (0.7 m/s, 0.07 rad/s).
+world:
+  ugv:
+    trajectory: circular
+    v_mps: 0.7
+    w_radps: 0.07
