@@ -326,7 +326,7 @@ class Autopilot:
             self.land_complete = True
             self._landed_since = w.t
         if self.land_complete:
-            if self.mode in (Mode.LAND, Mode.RTL):
+            if self.mode in (Mode.LAND, Mode.RTL, Mode.BRAKE):   # these modes disarm as soon as landed
                 self._do_disarm("Disarming motors: landed")
             elif self._guided.kind != "takeoff" and w.t - self._landed_since >= self.config.disarm_delay_s:
                 self._do_disarm("Disarming motors: auto disarm")

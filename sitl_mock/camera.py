@@ -23,6 +23,7 @@ Everything is computed from the arguments and the seed; no clocks or I/O.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -41,9 +42,11 @@ _NEAR_M = 1e-3  # near clip plane; anything closer is treated as behind the came
 _MIN_CLEARANCE_M = 1e-3  # a camera closer than this to the ground sees nothing
 _CLIP_MARGIN_PX = 2.0  # keep polygons a little beyond the image so AA edges stay outside
 _SUBPIXEL_SHIFT = 4  # polygon vertices are passed to OpenCV in 1/16 px
+_AA_FILL_GROWTH_PX = 0.65  # measured outward bias of cv2.fillConvexPoly(LINE_AA) edges
 _MIP_LEVELS = 4
 _NOISE_BANK_SIZE = 4
 _NOISE_PAD_PX = 32  # bank images are larger than a frame; each frame uses a random crop
+_TEXTURE_STREAM, _NOISE_STREAM, _FRAME_STREAM = range(3)  # independent RNG streams per seed
 
 
 @dataclass(frozen=True)
@@ -150,14 +153,26 @@ def make_ground_texture(name: str, size_px: int, rng: np.random.Generator) -> np
     return np.clip(base * lum[..., None], 0, 255).astype(np.uint8)
 
 
-def _mip_pyramid(texture: np.ndarray) -> list[np.ndarray]:
-    # Exact 2x2 box averages (INTER_AREA at factor 2) never mix opposite edges,
-    # so every level stays tileable.
-    levels = [texture]
-    for _ in range(_MIP_LEVELS - 1):
-        n = levels[-1].shape[0] // 2
-        levels.append(cv2.resize(levels[-1], (n, n), interpolation=cv2.INTER_AREA))
-    return levels
+@functools.lru_cache(maxsize=2)
+def _ground_mips(name: str, size_px: int, seed: int) -> tuple[np.ndarray, ...]:
+    """Mip levels of the ground tile, each stored as 2 x 2 copies of itself (read-only, shared by cameras).
+
+    Generating the tile takes most of a second, hence the cache. The 2 x 2 layout
+    is still exactly periodic, so BORDER_WRAP stays correct on it, while a view
+    centred in it never reaches its border and can use OpenCV's much faster
+    non-wrapping warp.
+    """
+    level = make_ground_texture(name, size_px, np.random.default_rng([seed, _TEXTURE_STREAM]))
+    mips = []
+    for _ in range(_MIP_LEVELS):
+        tiled = np.tile(level, (2, 2, 1))
+        tiled.flags.writeable = False
+        mips.append(tiled)
+        # Exact 2x2 box averages (INTER_AREA at factor 2) never mix opposite
+        # edges, so every level stays tileable.
+        n = level.shape[0] // 2
+        level = cv2.resize(level, (n, n), interpolation=cv2.INTER_AREA)
+    return tuple(mips)
 
 
 # --------------------------------------------------------------------------
@@ -166,8 +181,6 @@ def _mip_pyramid(texture: np.ndarray) -> list[np.ndarray]:
 
 def _clip_convex(poly: np.ndarray, plane: np.ndarray) -> np.ndarray:
     """Keep the part of a convex polygon (N x d points) where plane[:d] . p + plane[d] >= 0."""
-    if len(poly) == 0:
-        return poly
     dist = poly @ plane[:-1] + plane[-1]
     out = []
     n = len(poly)
@@ -185,16 +198,36 @@ def _shade(color_bgr: tuple[int, int, int], gain: float) -> tuple[int, int, int]
 
 
 def _motion_blur_kernel(length_px: float, angle_deg: float) -> np.ndarray:
-    """Normalised line kernel of the given length and direction."""
-    half = int(math.ceil(length_px / 2.0))
+    """Normalised kernel of a thin straight streak: bilinear splats of points along the segment."""
+    half = int(math.ceil(length_px / 2.0)) + 1
     k = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
     a = math.radians(angle_deg)
-    dx, dy = 0.5 * length_px * math.cos(a), 0.5 * length_px * math.sin(a)
-    s = 1 << _SUBPIXEL_SHIFT
-    p0 = (int(round((half - dx) * s)), int(round((half - dy) * s)))
-    p1 = (int(round((half + dx) * s)), int(round((half + dy) * s)))
-    cv2.line(k, p0, p1, 1.0, thickness=1, lineType=cv2.LINE_AA, shift=_SUBPIXEL_SHIFT)
+    for t in np.linspace(-length_px / 2.0, length_px / 2.0, int(math.ceil(4 * length_px)) + 1):
+        x, y = half + t * math.cos(a), half + t * math.sin(a)
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        k[y0 : y0 + 2, x0 : x0 + 2] += np.array([[(1 - fx) * (1 - fy), fx * (1 - fy)], [(1 - fx) * fy, fx * fy]], np.float32)
     return k / k.sum()
+
+
+def _inset_convex(uv: np.ndarray, inset_px: float) -> np.ndarray:
+    """Move every edge of a convex image polygon inwards by inset_px (polygons too thin for it are kept as they are)."""
+    nxt = np.concatenate((uv[1:], uv[:1]))
+    keep = np.hypot(*(nxt - uv).T) > 1e-6  # clipping can repeat a vertex
+    if not keep.all():
+        uv = uv[keep]
+        nxt = np.concatenate((uv[1:], uv[:1]))
+    if len(uv) < 3:
+        return uv
+    edge = nxt - uv
+    length = np.hypot(edge[:, 0], edge[:, 1])
+    twice_area = float(np.sum(uv[:, 0] * nxt[:, 1] - nxt[:, 0] * uv[:, 1]))
+    if abs(twice_area) < 4.0 * inset_px * length.sum():  # narrower than ~4 insets: would collapse
+        return uv
+    inward = math.copysign(1.0, twice_area) * np.column_stack((-edge[:, 1], edge[:, 0])) / length[:, None]
+    before = np.concatenate((inward[-1:], inward[:-1]))
+    # Miter offset: the vertex moves to where both neighbouring edges, shifted, meet.
+    return uv + inset_px * (before + inward) / (1.0 + np.sum(before * inward, axis=1))[:, None]
 
 
 # --------------------------------------------------------------------------
@@ -210,11 +243,11 @@ class DownwardCamera:
         self._K = config.intrinsics()
         self._mount_body = np.asarray(config.mount_body_m, dtype=float)
         # Separate streams so e.g. a change in the noise bank never changes the ground.
-        tex_seed, noise_seed, frame_seed = np.random.SeedSequence(seed).spawn(3)
-        texture = make_ground_texture(config.ground_texture, config.texture_size_px, np.random.default_rng(tex_seed))
-        self._mips = _mip_pyramid(texture)
-        self._noise_pos, self._noise_neg = self._make_noise_bank(np.random.default_rng(noise_seed))
-        self._frame_rng = np.random.default_rng(frame_seed)
+        self._mips = _ground_mips(config.ground_texture, config.texture_size_px, seed)
+        self._noise_bank = (
+            self._make_noise_bank(np.random.default_rng([seed, _NOISE_STREAM])) if config.noise_std > 0.0 else None
+        )
+        self._frame_rng = np.random.default_rng([seed, _FRAME_STREAM])
         self._blur_kernel = (
             _motion_blur_kernel(config.motion_blur_px, config.motion_blur_angle_deg) if config.motion_blur_px > 0 else None
         )
@@ -223,7 +256,8 @@ class DownwardCamera:
     @property
     def ground_texture_bgr(self) -> np.ndarray:
         """The full-resolution ground tile (see module docstring for its mapping to the ground)."""
-        return self._mips[0]
+        n = self.config.texture_size_px
+        return self._mips[0][:n, :n]
 
     # ---- geometry -------------------------------------------------------
 
@@ -255,17 +289,19 @@ class DownwardCamera:
         t = -R_cw @ p_world_cam
         return self._K @ np.column_stack((R_cw[:, 0], R_cw[:, 1], t))
 
-    def _frustum_planes(self) -> list[np.ndarray]:
-        """Half-spaces (a, b, c, d): a x + b y + c z + d >= 0 in camera coordinates, for the image plus a margin."""
+    def _frustum_planes(self) -> np.ndarray:
+        """Rows (a, b, c, d) of half-spaces a x + b y + c z + d >= 0 in camera coordinates: the image plus a margin."""
         c = self.config
         f, cx, cy, m = self.config.focal_px, c.width / 2.0, c.height / 2.0, _CLIP_MARGIN_PX
-        return [
-            np.array([0.0, 0.0, 1.0, -_NEAR_M]),
-            np.array([f, 0.0, cx + m, 0.0]),  # u >= -m
-            np.array([-f, 0.0, c.width - 1 + m - cx, 0.0]),  # u <= width - 1 + m
-            np.array([0.0, f, cy + m, 0.0]),  # v >= -m
-            np.array([0.0, -f, c.height - 1 + m - cy, 0.0]),  # v <= height - 1 + m
-        ]
+        return np.array(
+            [
+                [0.0, 0.0, 1.0, -_NEAR_M],
+                [f, 0.0, cx + m, 0.0],  # u >= -m
+                [-f, 0.0, c.width - 1 + m - cx, 0.0],  # u <= width - 1 + m
+                [0.0, f, cy + m, 0.0],  # v >= -m
+                [0.0, -f, c.height - 1 + m - cy, 0.0],  # v <= height - 1 + m
+            ]
+        )
 
     # ---- rendering ------------------------------------------------------
 
@@ -275,7 +311,8 @@ class DownwardCamera:
         p_world_cam, R_world_cam = self.camera_pose(p_world_body, roll, pitch, yaw)
         frame = np.empty((c.height, c.width, 3), np.uint8)
         cam_z = p_world_cam[2]
-        inside_box = -platform_pose.height_m < cam_z and platform_pose.contains(
+        # A camera touching the deck top counts as inside: it sees the top edge-on.
+        inside_box = -platform_pose.height_m <= cam_z and platform_pose.contains(
             p_world_cam[0], p_world_cam[1], self.platform.size_m
         )
         if cam_z > -_MIN_CLEARANCE_M:
@@ -298,34 +335,51 @@ class DownwardCamera:
         texel_per_px = height_agl_m / (c.focal_px * c.texture_m_per_px)
         level = int(np.clip(round(math.log2(max(texel_per_px, 1e-9))), 0, _MIP_LEVELS - 1))
         texture = self._mips[level]
-        # Express the ground relative to the tile corner nearest below the camera:
-        # OpenCV's warp stores source coordinates as int16, so absolute texture
-        # coordinates far from the origin would saturate.
+        # Shift the ground by whole tile periods so the camera's nadir lies in the
+        # central tile of the 2 x 2 layout: a view then stays inside the texture,
+        # and OpenCV's warp (which stores source coordinates as int16) never sees
+        # coordinates far from the origin.
         period_m = c.texture_size_px * c.texture_m_per_px
-        n0 = math.floor(p_world_cam[0] / period_m) * period_m
-        e0 = math.floor(p_world_cam[1] / period_m) * period_m
+        n0 = math.ceil((p_world_cam[0] + period_m / 2.0) / period_m) * period_m
+        e0 = math.floor((p_world_cam[1] - period_m / 2.0) / period_m) * period_m
         # Level-k texel (x, y) has its centre at level-0 coordinate 2^k x + (2^k - 1) / 2.
         s = c.texture_m_per_px
         k = 2.0**level
         o = (k - 1.0) / 2.0
         world_from_texel = np.array([[0.0, -s * k, n0 - s * o], [s * k, 0.0, e0 + s * o], [0.0, 0.0, 1.0]])
-        img_from_texel = self._ground_homography(p_world_cam, R_world_cam) @ world_from_texel
+        texel_from_img = np.linalg.inv(self._ground_homography(p_world_cam, R_world_cam) @ world_from_texel)
+        in_texture = self._view_inside(texel_from_img, texture.shape[0])
         cv2.warpPerspective(
             texture,
-            np.linalg.inv(img_from_texel),
+            texel_from_img,
             (c.width, c.height),
             dst=frame,
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_WRAP,
+            borderMode=cv2.BORDER_REPLICATE if in_texture else cv2.BORDER_WRAP,
         )
         self._draw_sky(frame, R_world_cam)
+
+    def _view_inside(self, texel_from_img: np.ndarray, texture_px: int) -> bool:
+        """Does the whole image map inside the texture (so no border handling is needed)?
+
+        With every corner ray hitting the ground, the image maps to a convex quad,
+        so checking its corners suffices; the 1-texel margin is for bilinear taps.
+        """
+        c = self.config
+        corners = np.array([[0, 0, 1], [c.width - 1, 0, 1], [c.width - 1, c.height - 1, 1], [0, c.height - 1, 1]], float)
+        t = corners @ texel_from_img.T
+        if np.any(t[:, 2] <= 0.0):
+            return False
+        xy = t[:, :2] / t[:, 2:3]
+        return bool(np.all((xy >= 0.0) & (xy <= texture_px - 2.0)))
 
     def _draw_sky(self, frame: np.ndarray, R_world_cam: np.ndarray) -> None:
         """Paint pixels whose ray does not go down (the warp maps them to ground behind the camera)."""
         c = self.config
         # World-down component of the ray through (u, v): R_wc[2] . K^-1 (u, v, 1) = l . (u, v, 1).
         l = np.linalg.inv(self._K).T @ R_world_cam[2]
-        x0, y0, x1, y1 = -0.5, -0.5, c.width - 0.5, c.height - 0.5
+        m = _CLIP_MARGIN_PX
+        x0, y0, x1, y1 = -m, -m, c.width - 1 + m, c.height - 1 + m
         rect = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
         sky = _clip_convex(rect, -l)
         if len(sky) >= 3:
@@ -350,7 +404,8 @@ class DownwardCamera:
     def _fill_world_polygon(self, frame, poly_world: np.ndarray, color_bgr, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
         """Fill a convex planar world polygon, clipped to the view frustum first (corners may be behind the camera)."""
         poly_cam = (poly_world - p_world_cam) @ R_world_cam  # rows: R_cw @ (p - c)
-        for plane in self._frustum:
+        outside = (poly_cam @ self._frustum[:, :3].T + self._frustum[:, 3] < 0.0).any(axis=0)
+        for plane in self._frustum[outside]:
             poly_cam = _clip_convex(poly_cam, plane)
         if len(poly_cam) < 3:
             return
@@ -359,6 +414,10 @@ class DownwardCamera:
 
     @staticmethod
     def _fill_image_polygon(frame: np.ndarray, uv: np.ndarray, color_bgr) -> None:
+        # OpenCV's anti-aliased fill draws a 1-px AA line centred on each edge on top of
+        # the filled interior, which grows the shape by ~0.65 px per edge; inset to
+        # cancel that, or a 54 px deck seen from 5 m would look 2.5 % too close.
+        uv = _inset_convex(uv, _AA_FILL_GROWTH_PX)
         pts = np.round(uv * (1 << _SUBPIXEL_SHIFT)).astype(np.int32)
         cv2.fillConvexPoly(frame, pts, color_bgr, lineType=cv2.LINE_AA, shift=_SUBPIXEL_SHIFT)
 
@@ -383,10 +442,11 @@ class DownwardCamera:
             cv2.convertScaleAbs(frame, dst=frame, alpha=c.light_gain)
         if self._blur_kernel is not None:
             frame = cv2.filter2D(frame, -1, self._blur_kernel, borderType=cv2.BORDER_REFLECT)
-        if c.noise_std > 0.0:
+        if self._noise_bank is not None:
+            positive, negative = self._noise_bank
             i = int(self._frame_rng.integers(_NOISE_BANK_SIZE))
             dy, dx = (int(v) for v in self._frame_rng.integers(_NOISE_PAD_PX + 1, size=2))
             window = np.s_[i, dy : dy + c.height, dx : dx + c.width]
-            cv2.add(frame, self._noise_pos[window], dst=frame)
-            cv2.subtract(frame, self._noise_neg[window], dst=frame)
+            cv2.add(frame, positive[window], dst=frame)
+            cv2.subtract(frame, negative[window], dst=frame)
         return frame
