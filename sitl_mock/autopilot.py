@@ -69,7 +69,7 @@ IGNORE_ACC = 0b111_000_000
 IGNORE_YAW = 1024
 IGNORE_YAW_RATE = 2048
 
-FORCE_MAGIC = 21196      # param2 of ARM_DISARM that forces it, as ArduPilot accepts
+FORCE_MAGIC = 21196      # param2 of ARM_DISARM that forces a disarm (ArduPilot forces arming with 2989)
 ARMABLE_MODES = (Mode.STABILIZE, Mode.GUIDED, Mode.LOITER)
 
 

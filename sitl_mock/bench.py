@@ -13,6 +13,7 @@ import os
 import platform
 import time
 
+import cv2
 import numpy as np
 
 from sitl_mock.autopilot import Arm, Autopilot, Frame, Mode, PositionTarget, SetMode, Takeoff
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per figure (default 30)")
     args = parser.parse_args(argv)
+    cv2.setNumThreads(1)   # the figures are for one core
     print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
           f"python {platform.python_version()}, one core used")
     step = bench_step(args.seconds)

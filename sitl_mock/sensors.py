@@ -120,7 +120,7 @@ class Sensors:
         dist = math.inf
         if d_world[2] > 1e-6:
             top_z = -deck.height_m
-            if v.p_world[2] < top_z:
+            if v.p_world[2] <= top_z:          # resting on the deck counts: it reads ~0
                 s = (top_z - v.p_world[2]) / d_world[2]
                 hit = v.p_world + s * d_world
                 if deck.contains(hit[0], hit[1], platform.size_m):

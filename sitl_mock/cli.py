@@ -1,0 +1,146 @@
+"""`sitl-mock`: run the simulator as a MAVLink vehicle, like ArduPilot SITL.
+
+`sitl-mock` alone is `sitl-mock run`: the default scenario in real time until
+stopped. Other subcommands add a parser in `build_parser` and reuse
+`add_run_arguments` / `scenario_from_args` for the options they share.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+
+from sitl_mock.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
+from sitl_mock.runner import DEFAULT_FRAME_PORT, Runner
+from sitl_mock.scenario import Scenario, ScenarioError, load_scenario
+from sitl_mock.ugv import TRAJECTORIES
+
+PROG = "sitl-mock"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr, exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _endpoint(text: str) -> str:
+    try:
+        Endpoint.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _port(text: str) -> int:
+    value = int(text) if text.isdigit() else -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"not a TCP port: {text}")
+    return value
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that pick and pace a simulated world."""
+    parser.add_argument("--scenario", metavar="NAME_OR_YAML",
+                        help="scenario name (config/scenarios/NAME.yaml) or YAML file; default: built-in defaults")
+    parser.add_argument("--speedup", type=_non_negative, default=1.0, metavar="N",
+                        help="simulated seconds per wall second; 0 = as fast as possible (default 1)")
+    parser.add_argument("--duration", type=_non_negative, metavar="S",
+                        help="stop after S seconds of simulated time (default: run until stopped)")
+    parser.add_argument("--mavlink", type=_endpoint, action="append", metavar="ENDPOINT",
+                        help="tcpin|udpin|udpout:HOST:PORT, repeatable; replaces the defaults "
+                             f"({', '.join(DEFAULT_ENDPOINTS)})")
+    parser.add_argument("--frames-port", type=_port, default=DEFAULT_FRAME_PORT, metavar="PORT",
+                        help=f"TCP port of the camera frame stream on 127.0.0.1; 0 disables the camera "
+                             f"(default {DEFAULT_FRAME_PORT})")
+    parser.add_argument("--no-camera", action="store_true", help="no camera frames (same as --frames-port 0)")
+    parser.add_argument("--ugv-trajectory", choices=TRAJECTORIES, help="override the scenario's UGV trajectory")
+    parser.add_argument("--vx", type=float, metavar="M/S", help="override the UGV's forward speed")
+    parser.add_argument("--wz", type=float, metavar="RAD/S", help="override the UGV's yaw rate")
+    parser.add_argument("--seed", type=int, help="override the scenario's random seed")
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario named by --scenario with the command-line overrides applied; raises ScenarioError."""
+    scenario = load_scenario(args.scenario)
+    ugv_changes = {key: value for key, value in (
+        ("trajectory", args.ugv_trajectory), ("v_mps", args.vx), ("w_radps", args.wz)) if value is not None}
+    world_changes = {"seed": args.seed} if args.seed is not None else {}
+    try:
+        if ugv_changes:
+            world_changes["ugv"] = dataclasses.replace(scenario.world.ugv, **ugv_changes)
+        if world_changes:
+            scenario = dataclasses.replace(scenario, world=dataclasses.replace(scenario.world, **world_changes))
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    return scenario
+
+
+def frame_port_from_args(args: argparse.Namespace) -> int | None:
+    return None if args.no_camera or args.frames_port == 0 else args.frames_port
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    try:
+        scenario = scenario_from_args(args)
+        runner = Runner(scenario, speedup=args.speedup, endpoints=args.mavlink or DEFAULT_ENDPOINTS,
+                        frame_port=frame_port_from_args(args))
+    except ScenarioError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{PROG}: error: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    frames = "no camera" if runner.frame_address is None else "camera frames on tcp %s:%d" % runner.frame_address
+    pace = "as fast as possible" if args.speedup == 0 else f"{args.speedup:g}x real time"
+    until = "until stopped" if args.duration is None else f"for {args.duration:g} s of sim time"
+    print(f"{PROG}: scenario {args.scenario or 'default'}, MAVLink on {', '.join(runner.server.addresses)}; "
+          f"{frames}; {pace} {until}", flush=True)
+    runner.run(args.duration)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="MAVLink mock of ArduCopter SITL for landing on a moving ground vehicle.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    run = commands.add_parser("run", help="serve the simulated vehicle over MAVLink (the default)")
+    add_run_arguments(run)
+    run.set_defaults(func=cmd_run)
+    demo = commands.add_parser("demo", help="fly a scripted flight against the mock over MAVLink and report it")
+    demo.add_argument("--speedup", type=_non_negative, default=4.0, metavar="N",
+                      help="simulated seconds per wall second; 0 = as fast as possible (default 4)")
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sitl_mock.demo import main as demo_main   # imports pymavlink with MAVLink 2 selected
+
+    return demo_main(speedup=args.speedup)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # No subcommand means `run`: `sitl-mock --speedup 5` is `sitl-mock run --speedup 5`.
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
+        argv.insert(0, "run")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format=f"{PROG}: %(message)s")
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

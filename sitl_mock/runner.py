@@ -1,0 +1,187 @@
+"""The real-time loop of the `sitl-mock` process.
+
+Each iteration advances the autopilot and the world by one fixed physics step,
+captures a camera frame when one is due, serves MAVLink, and then waits for the
+wall clock to catch up with `speedup` x simulated time. The simulation never
+races to catch up after a stall: it re-anchors its clock and says so once.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from sitl_mock.autopilot import Autopilot
+from sitl_mock.camera import CameraConfig, DownwardCamera
+from sitl_mock.frame_stream import FrameServer
+from sitl_mock.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
+from sitl_mock.platform import PlatformConfig
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import World
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PHYSICS_DT_S = 1.0 / 120.0
+DEFAULT_FRAME_PORT = 5600
+MAX_LAG_S = 0.25          # wall seconds behind schedule before the loop gives up catching up
+_TIME_EPS_S = 1e-9
+
+
+class CameraFeed:
+    """Renders the truth pose at the camera rate and publishes each frame latency_s of sim time later."""
+
+    def __init__(self, config: CameraConfig, platform: PlatformConfig, seed: int, host: str, port: int):
+        self.camera = DownwardCamera(config, platform, seed)
+        self.server = FrameServer(host, port)
+        self.period_s = 1.0 / config.rate_hz
+        self.latency_s = config.latency_s
+        self.next_capture_s = 0.0
+        self.seq = 0                                   # counts captures
+        self._fifo: deque[tuple[int, float, np.ndarray]] = deque()
+
+    def step(self, world: World) -> None:
+        t = world.t
+        if t + _TIME_EPS_S >= self.next_capture_s:
+            s = world.truth
+            frame = self.camera.render(s.p_world, s.roll, s.pitch, s.yaw, world.deck_pose())
+            self._fifo.append((self.seq, t, frame))
+            self.seq += 1
+            self.next_capture_s += self.period_s
+            if self.next_capture_s <= t:               # never a burst of captures after a stall
+                self.next_capture_s = t + self.period_s
+        while self._fifo and self._fifo[0][1] + self.latency_s <= t + _TIME_EPS_S:
+            self.server.publish(*self._fifo.popleft())
+        self.server.poll()
+
+    def close(self) -> None:
+        self.server.close()
+
+
+class Runner:
+    """One simulated flight: world, autopilot, MAVLink server and camera feed, paced against the wall clock.
+
+    speedup: simulated seconds per wall second; 0 runs as fast as possible.
+    frame_port: TCP port of the camera frame stream (0 picks a free one), None for no camera.
+    A Runner runs once: `run()` (blocking, stops on SIGINT/SIGTERM when in the main
+    thread) or `start()` ... `stop()` (a background thread, for tests).
+    """
+
+    def __init__(self, scenario: Scenario, speedup: float = 1.0,
+                 endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
+                 frame_port: int | None = DEFAULT_FRAME_PORT, physics_dt: float = DEFAULT_PHYSICS_DT_S,
+                 frame_host: str = "127.0.0.1", origin: GeoOrigin = GeoOrigin()):
+        if not speedup >= 0.0:
+            raise ValueError(f"speedup must be >= 0 (0 = as fast as possible), got {speedup}")
+        if not physics_dt > 0.0:
+            raise ValueError(f"physics_dt must be > 0, got {physics_dt}")
+        self.speedup = speedup
+        self.physics_dt = physics_dt
+        self.world = World(scenario.world)
+        self.autopilot = Autopilot(self.world, scenario.autopilot)
+        self.server = MavlinkServer(self.autopilot, endpoints, origin)
+        try:
+            self.camera = None if frame_port is None else CameraFeed(
+                scenario.camera, scenario.world.platform, scenario.world.seed, frame_host, frame_port)
+        except OSError:
+            self.server.close()
+            raise
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._warned_lag = False
+        self._closed = False
+
+    @property
+    def frame_address(self) -> tuple[str, int] | None:
+        return None if self.camera is None else self.camera.server.address
+
+    # -- running -------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until stopped or until the simulated clock reaches duration_s; then close everything."""
+        restore = self._install_signal_handlers()
+        try:
+            self._loop(duration_s)
+        finally:
+            for sig, handler in restore.items():
+                signal.signal(sig, handler)
+            self._close()
+
+    def start(self, duration_s: float | None = None) -> Runner:
+        """Run in a background thread; the ports are bound already, so clients may connect at once."""
+        self._thread = threading.Thread(target=self._run_in_thread, args=(duration_s,),
+                                        name="sitl-mock", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the loop (from any thread), wait for it, and re-raise anything that broke it."""
+        self._stop.set()
+        if self._thread is None:
+            self._close()                 # never started: just release the ports
+        else:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                raise RuntimeError(f"sitl-mock loop did not stop within {timeout_s} s")
+        if self._error is not None:
+            raise self._error
+
+    def __enter__(self) -> Runner:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _run_in_thread(self, duration_s: float | None) -> None:
+        try:
+            self._loop(duration_s)
+        except BaseException as exc:      # handed to stop(), which re-raises it in the caller
+            self._error = exc
+            log.exception("sitl-mock loop failed")
+        finally:
+            self._close()
+
+    def _install_signal_handlers(self) -> dict:
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: self._stop.set())
+        return previous
+
+    def _loop(self, duration_s: float | None) -> None:
+        world, dt = self.world, self.physics_dt
+        wall0, sim0 = time.monotonic(), world.t
+        while not self._stop.is_set():
+            if duration_s is not None and world.t + _TIME_EPS_S >= duration_s:
+                return
+            self.autopilot.step(dt)
+            if self.camera is not None:
+                self.camera.step(world)
+            self.server.poll()
+            self.server.update()
+            if self.speedup > 0:
+                wall0, sim0 = self._pace(wall0, sim0)
+
+    def _pace(self, wall0: float, sim0: float) -> tuple[float, float]:
+        """Sleep until the wall clock matches the sim clock; re-anchor (and warn once) if far behind."""
+        ahead_s = wall0 + (self.world.t - sim0) / self.speedup - time.monotonic()
+        if ahead_s > 0:
+            time.sleep(ahead_s)
+        elif -ahead_s > MAX_LAG_S:
+            if not self._warned_lag:
+                log.warning("cannot keep up with %gx real time; running as fast as it can", self.speedup)
+                self._warned_lag = True
+            return time.monotonic(), self.world.t
+        return wall0, sim0
+
+    def _close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.server.close()
+        if self.camera is not None:
+            self.camera.close()
