@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.config import ConfigError, build, read_yaml
+from companion.config_loader import ConfigError, build, read_yaml
 from sitl_mock.autopilot import AutopilotConfig
 from sitl_mock.camera import CameraConfig
 from sitl_mock.world import WorldConfig

@@ -1,0 +1,84 @@
+"""Height-adaptive PI on each horizontal axis, and the vertical laws (section 3.3.1).
+
+The gains follow eq. 7, K = Q exp(-T z), with z the height above the deck;
+the paper's fit is Kp = 0.7 exp(-0.002 z) and Ki = 0.2 exp(-0.002 z). (Over
+0-4 m these change by under 1 %, so the paper's height adaptation is nominal;
+the form stays so that another fit can use it.) The error is the platform's
+position relative to the UAV in the level frame (forward, right), so a
+positive error asks for a positive velocity. The integral is clamped so the
+output cannot wind up beyond its limit (anti-windup), and errors inside the
+deadband count as zero.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    kp_q: float = 0.7              # eq. 7: Kp = kp_q * exp(-kp_t * z)
+    kp_t: float = 0.002
+    ki_q: float = 0.2              # eq. 7: Ki = ki_q * exp(-ki_t * z)
+    ki_t: float = 0.002
+    v_max_mps: float = 2.0         # horizontal command limit (the airframe's)
+    deadband_m: float = 0.0
+    tracking_height_m: float = 4.0  # section 3.1: nominal height above the deck
+    climb_mps: float = 1.0         # taking off and re-localizing (section 3.1)
+    descent_high_mps: float = 0.3  # landing, above the switch height (section 3.3.1)
+    descent_low_mps: float = 2.0   # landing, below it
+    descent_switch_m: float = 0.7
+    height_gain_per_s: float = 1.0  # holds the tracking height (P on the height error)
+    vz_max_mps: float = 1.0
+
+
+@dataclass
+class _Axis:
+    integral: float = 0.0
+
+
+class HeightAdaptivePI:
+    """One PI per horizontal axis; `step` is given the time step, never reads a clock."""
+
+    def __init__(self, config: ControlConfig):
+        self.config = config
+        self._axes = (_Axis(), _Axis())
+
+    def reset(self) -> None:
+        for a in self._axes:
+            a.integral = 0.0
+
+    def gains(self, z_m: float) -> tuple[float, float]:
+        c = self.config
+        return c.kp_q * math.exp(-c.kp_t * z_m), c.ki_q * math.exp(-c.ki_t * z_m)   # eq. 7
+
+    def step(self, error_level: tuple[float, float], z_m: float, dt: float) -> tuple[float, float]:
+        """Velocity command (forward, right) in m/s for the error (forward, right) in m."""
+        c = self.config
+        kp, ki = self.gains(max(z_m, 0.0))
+        out = []
+        for axis, e in zip(self._axes, error_level):
+            if abs(e) <= c.deadband_m:
+                e = 0.0
+            axis.integral += e * dt
+            if ki > 0:       # anti-windup: the integral alone never exceeds the output limit
+                limit = c.v_max_mps / ki
+                axis.integral = min(max(axis.integral, -limit), limit)
+            u = kp * e + ki * axis.integral                                        # eq. 4, Kd = 0
+            out.append(min(max(u, -c.v_max_mps), c.v_max_mps))
+        # Keep the command's direction when the pair exceeds the horizontal limit.
+        n = math.hypot(*out)
+        if n > c.v_max_mps:
+            out = [u * c.v_max_mps / n for u in out]
+        return out[0], out[1]
+
+
+def hold_height_vz(config: ControlConfig, height_m: float, target_m: float) -> float:
+    """Down velocity that brings the height to target (positive is down)."""
+    vz = config.height_gain_per_s * (height_m - target_m)
+    return min(max(vz, -config.vz_max_mps), config.vz_max_mps)
+
+
+def landing_vz(config: ControlConfig, range_m: float) -> float:
+    """Section 3.3.1: descend slowly while the whole deck is in view, fast for the last part."""
+    return config.descent_high_mps if range_m > config.descent_switch_m else config.descent_low_mps

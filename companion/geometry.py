@@ -1,0 +1,134 @@
+"""From a pixel to the platform's position relative to the UAV (paper section 3.2, eqs. 1-3, 5, 8).
+
+Frames: camera (x right in the image, y down in the image, z along the
+optical axis), body FRD, level (body with roll and pitch removed: forward,
+right, down) and world (local NED, as LOCAL_POSITION_NED). The paper's UAV
+x/y axes are forward/right.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics, distortion and mounting of the downward camera.
+
+    K and the distortion coefficients are OpenCV's (as its calibration files
+    store them); without a calibration, K follows from the horizontal field of
+    view with cx = width / 2, cy = height / 2 (the pixel-centre convention of
+    OpenCV: integer (u, v) is the centre of pixel img[v, u]).
+    """
+
+    width: int = 640
+    height: int = 480
+    hfov_rad: float = math.radians(100.0)
+    K: tuple[float, ...] | None = None                  # row-major 3x3; None: from hfov
+    dist: tuple[float, ...] = ()                        # k1, k2, p1, p2[, k3...]; empty: none
+    mount_body_m: tuple[float, float, float] = (0.15, 0.0, 0.0)
+    # Rotation camera -> body, row-major. Default: looking straight down with
+    # the image top towards the nose (x_cam = right, y_cam = backward, z_cam = down).
+    R_body_cam: tuple[float, ...] = (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera width/height must be > 0, got {self.width}x{self.height}")
+        if not 0.0 < self.hfov_rad < math.pi:
+            raise ValueError(f"camera hfov must be between 0 and 180 deg, got {math.degrees(self.hfov_rad):g}")
+        if self.K is not None and len(self.K) != 9:
+            raise ValueError(f"camera K must have 9 entries (row-major 3x3), got {len(self.K)}")
+        if len(self.R_body_cam) != 9:
+            raise ValueError(f"camera R_body_cam must have 9 entries, got {len(self.R_body_cam)}")
+
+    def matrix(self) -> np.ndarray:
+        if self.K is not None:
+            return np.array(self.K, dtype=float).reshape(3, 3)
+        f = (self.width / 2.0) / math.tan(self.hfov_rad / 2.0)
+        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+
+    def rotation_body_cam(self) -> np.ndarray:
+        return np.array(self.R_body_cam, dtype=float).reshape(3, 3)
+
+
+class Geometry:
+    """Back-projection of detections with one camera model (matrices computed once)."""
+
+    def __init__(self, camera: CameraModel):
+        self.camera = camera
+        self.K = camera.matrix()
+        self.K_inv = np.linalg.inv(self.K)
+        self.dist = np.array(camera.dist, dtype=float) if camera.dist else None
+        self.R_bc = camera.rotation_body_cam()
+        self.t_bc = np.array(camera.mount_body_m, dtype=float)
+
+    def normalized(self, uv: tuple[float, float]) -> np.ndarray:
+        """Pixel -> normalized camera ray (x/z, y/z, 1), undistorted (the paper assumes this, section 3.2)."""
+        if self.dist is not None:
+            pts = cv2.undistortPoints(np.array([[uv]], dtype=float), self.K, self.dist)
+            return np.array([pts[0, 0, 0], pts[0, 0, 1], 1.0])
+        return self.K_inv @ np.array([uv[0], uv[1], 1.0])
+
+    def camera_point(self, uv: tuple[float, float], Z: float) -> np.ndarray:
+        """Eq. 3: the point at depth Z along the optical axis that images at uv (camera frame)."""
+        return Z * self.normalized(uv)
+
+    def platform_level(self, uv: tuple[float, float], height_m: float, roll: float, pitch: float,
+                       compensate_tilt: bool) -> np.ndarray:
+        """Platform centre relative to the body origin, level frame (fwd, right, down).
+
+        height_m is the vertical distance from the body origin down to the deck
+        top. With compensate_tilt the camera ray is rotated by the frame's roll
+        and pitch and intersected with the horizontal deck plane; without it,
+        the paper's route: eq. 3 with Z = height, then eq. 5 (camera -> body),
+        taking body as level (the paper discards tilted frames instead).
+        """
+        if not compensate_tilt:
+            p_cam = self.camera_point(uv, height_m - self.t_bc[2])
+            return self.R_bc @ p_cam + self.t_bc                      # eq. 5
+        R_lb = rot_level_body(roll, pitch)
+        ray_level = R_lb @ (self.R_bc @ self.normalized(uv))
+        cam_level = R_lb @ self.t_bc
+        if ray_level[2] <= 1e-6:
+            raise ValueError("the pixel's ray does not point down: cannot meet the deck")
+        s = (height_m - cam_level[2]) / ray_level[2]
+        return cam_level + s * ray_level
+
+    def beam_pixel(self, height_m: float) -> tuple[float, float]:
+        """Where the body-down axis (the rangefinder's beam) meets the deck plane, in pixels (level flight)."""
+        p_cam = self.R_bc.T @ (np.array([0.0, 0.0, height_m]) - self.t_bc)
+        uvw = self.K @ p_cam
+        return uvw[0] / uvw[2], uvw[1] / uvw[2]
+
+    def expected_area_px(self, height_m: float, size_m: float) -> float:
+        """Image area of a level square deck of side size_m seen from height_m above it."""
+        Z = height_m - self.t_bc[2]
+        f = self.K[0, 0] * self.K[1, 1]
+        return f * (size_m / Z) ** 2 if Z > 0 else math.inf
+
+
+def rot_level_body(roll: float, pitch: float) -> np.ndarray:
+    """R such that v_level = R @ v_body (pitch then roll of ZYX Euler, yaw removed)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    return np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+
+
+def level_to_world(p_level: np.ndarray, yaw: float) -> np.ndarray:
+    """Rotate a level-frame vector into world NED (eq. 8 without the translation)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c * p_level[0] - s * p_level[1], s * p_level[0] + c * p_level[1], p_level[2]])
+
+
+def world_to_level(v_world: np.ndarray, yaw: float) -> np.ndarray:
+    """Rotate a world NED vector into the level frame (eq. 9 without the translation)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c * v_world[0] + s * v_world[1], -s * v_world[0] + c * v_world[1], v_world[2]])
+
+
+def tilt_rad(roll: float, pitch: float) -> float:
+    """Angle between the body's down axis and the vertical."""
+    return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))

@@ -1,0 +1,140 @@
+"""One step per camera frame: observation in, command out (DESIGN.md "Data flow").
+
+frame -> detect -> height and geometry -> measurement (level and world) ->
+predict (Kalman filter) -> target relative to the UAV -> height-adaptive PI
+-> level-frame velocity; the mission state machine decides which law
+applies and what to ask of the autopilot. Pure: time, frames and telemetry
+come in with the observation; nothing here reads a clock, a socket or a file.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.control import HeightAdaptivePI
+from companion.detection import Detection, PlatformDetector
+from companion.geometry import Geometry, world_to_level
+from companion.height import HeightEstimate, height_above_deck
+from companion.measurement import Measurement, horizontal_error, measure
+from companion.mission import AutopilotRequest, Mission, MissionInputs, State
+from companion.prediction import PlatformEstimate, PlatformPredictor
+from companion.config import CompanionConfig
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the autopilot reported, paired with the frame's time by the shell."""
+
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+    p_local: tuple[float, float, float] | None = None    # LOCAL_POSITION_NED (None: no world frame)
+    v_local: tuple[float, float, float] | None = None
+    range_m: float | None = None                          # DISTANCE_SENSOR, latest reading
+    range_age_s: float = math.inf
+    alt_above_home_m: float | None = None                 # home.z - local.z (home is on the deck)
+    armed: bool = False
+    mode: int = 0                                         # ArduCopter custom_mode
+    landed_state: int = 0                                 # MAV_LANDED_STATE
+
+
+@dataclass(frozen=True)
+class Observation:
+    t: float                                              # on the autopilot's timeline, s
+    telemetry: Telemetry
+    frame: np.ndarray | None = None                       # BGR; or give the detection instead
+    detection: Detection | None = None
+    signals: frozenset[str] = frozenset()                 # takeoff, land, abort
+
+
+@dataclass(frozen=True)
+class Command:
+    t: float
+    state: State
+    v_level: tuple[float, float, float] | None            # forward, right, down (m/s); None: send nothing
+    yaw_rate: float = 0.0
+    requests: tuple[AutopilotRequest, ...] = ()
+    events: tuple[str, ...] = ()
+    lost: bool = False
+    detection: Detection | None = None
+    measurement: Measurement | None = None
+    estimate: PlatformEstimate | None = None
+    error_level: tuple[float, float] | None = None        # what the controller acted on (fwd, right)
+    height: HeightEstimate | None = None
+
+
+class Pipeline:
+    def __init__(self, config: CompanionConfig | None = None, state: State = State.LANDED):
+        self.config = config = config or CompanionConfig()
+        self.detector = PlatformDetector(config.detection)
+        self.geometry = Geometry(config.camera)
+        self.predictor = PlatformPredictor(config.prediction)
+        self.controller = HeightAdaptivePI(config.control)
+        self.mission = Mission(config.mission, config.control, state)
+        self._t_prev: float | None = None
+        self._last_measurement: Measurement | None = None
+
+    @property
+    def state(self) -> State:
+        return self.mission.state
+
+    def step(self, obs: Observation) -> Command:
+        c, tel = self.config, obs.telemetry
+        dt = 0.0 if self._t_prev is None else max(obs.t - self._t_prev, 0.0)
+        self._t_prev = obs.t
+        height = height_above_deck(c.height, tel.range_m, tel.range_age_s, tel.roll, tel.pitch, tel.alt_above_home_m)
+
+        detection = obs.detection
+        if detection is None and obs.frame is not None:
+            expected = self.geometry.expected_area_px(height.height_m, c.platform_size_m) if height else None
+            detection = self.detector.detect(obs.frame, expected_area_px=expected)
+
+        measurement = None
+        if detection is not None and height is not None:
+            measurement = measure(c.measurement, self.geometry, obs.t, detection.centroid_px, detection.clipped,
+                                  height.height_m, tel.roll, tel.pitch, tel.yaw, tel.p_local)
+        reacquired = self.state == State.RELOCALIZING and detection is not None
+        if measurement is not None:
+            self._last_measurement = measurement
+            if c.prediction.enabled and measurement.p_world is not None:
+                if reacquired and c.prediction.reset_after_s > 0:
+                    self.predictor.reset()
+                self.predictor.update(obs.t, measurement.p_world)
+        estimate = self.predictor.estimate(obs.t) if c.prediction.enabled and tel.p_local is not None else None
+
+        fresh_range = tel.range_m if tel.range_age_s <= c.height.rangefinder_max_age_s else None
+        v_platform = estimate.v_world if estimate is not None else None
+        out = self.mission.step(MissionInputs(
+            t=obs.t, signals=obs.signals, seen=detection is not None,
+            measured_error_m=horizontal_error(measurement.p_level) if measurement is not None else None,
+            height_m=height.height_m if height else None, range_m=fresh_range,
+            alt_above_home_m=tel.alt_above_home_m, armed=tel.armed, mode=tel.mode,
+            landed_state=tel.landed_state,
+            v_uav_world=tel.v_local[:2] if tel.v_local is not None else None, v_platform_world=v_platform,
+        ))
+
+        error = self._target_error(estimate, tel) if out.horizontal else None
+        if out.state in (State.RELOCALIZING, State.LANDED) or out.vz_mps is None:
+            self.controller.reset()
+        v_level = None
+        if out.vz_mps is not None:
+            fwd = right = 0.0
+            if error is not None:
+                z = height.height_m if height else c.control.tracking_height_m
+                fwd, right = self.controller.step(error, z, dt)
+            v_level = (fwd, right, out.vz_mps)
+        return Command(obs.t, out.state, v_level, 0.0, out.requests, out.events, out.lost, detection,
+                       measurement, estimate, error, height)
+
+    def _target_error(self, estimate: PlatformEstimate | None, tel: Telemetry) -> tuple[float, float] | None:
+        """The platform (predicted, section 3.3.2, or as last measured) relative to the UAV, level frame."""
+        if estimate is not None:
+            d = np.array([estimate.target_world[0] - tel.p_local[0], estimate.target_world[1] - tel.p_local[1], 0.0])
+            e = world_to_level(d, tel.yaw)                                  # eq. 9
+            return float(e[0]), float(e[1])
+        m = self._last_measurement
+        if m is None or m.t < self._t_prev - self.config.mission.loss_timeout_s:
+            return None
+        return m.p_level[0], m.p_level[1]
