@@ -5,9 +5,9 @@ the paper's fit is Kp = 0.7 exp(-0.002 z) and Ki = 0.2 exp(-0.002 z). (Over
 0-4 m these change by under 1 %, so the paper's height adaptation is nominal;
 the form stays so that another fit can use it.) The error is the platform's
 position relative to the UAV in the level frame (forward, right), so a
-positive error asks for a positive velocity. The integral is clamped so the
-output cannot wind up beyond its limit (anti-windup), and errors inside the
-deadband count as zero.
+positive error asks for a positive velocity. The integral stops while the
+output is saturated and is clamped to the output limit (anti-windup), and
+errors inside the deadband count as zero.
 """
 from __future__ import annotations
 
@@ -60,8 +60,12 @@ class HeightAdaptivePI:
         for axis, e in zip(self._axes, error_level):
             if abs(e) <= c.deadband_m:
                 e = 0.0
-            axis.integral += e * dt
-            if ki > 0:       # anti-windup: the integral alone never exceeds the output limit
+            # Anti-windup: no integration while the output is saturated in the
+            # error's direction, and the integral term alone never exceeds the limit.
+            saturated = abs(kp * e + ki * axis.integral) >= c.v_max_mps and (kp * e + ki * axis.integral) * e > 0
+            if not saturated:
+                axis.integral += e * dt
+            if ki > 0:
                 limit = c.v_max_mps / ki
                 axis.integral = min(max(axis.integral, -limit), limit)
             u = kp * e + ki * axis.integral                                        # eq. 4, Kd = 0

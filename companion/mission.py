@@ -121,6 +121,7 @@ class Mission:
 
     def step(self, x: MissionInputs) -> MissionOutput:
         c, m = self.config, self.m
+        started_in = self.state
         events: list[str] = []
         requests: list[AutopilotRequest | None] = []
         if x.seen:
@@ -165,7 +166,7 @@ class Mission:
                      f"error {x.measured_error_m:.2f} m > {c.landing_error_max_m:g} m below {c.landing_error_below_m:g} m")
 
         if self.state == State.RELOCALIZING:
-            if x.seen:
+            if x.seen and started_in == State.RELOCALIZING:    # seen *again*, in a later frame
                 m.lost = False
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "platform seen again")

@@ -1,0 +1,47 @@
+# The project's best configuration. Same control law as the paper (section
+# 3.3.1, eq. 7) and the same estimator structure (section 3.3.2), with
+# robustness added where the paper's pipeline is fragile. Differences from
+# config/paper.yaml are marked "(differs)".
+platform_size_m: 1.0            # section 4.1
+camera:                         # tum_simulator's AR.Drone bottom camera
+  width: 640
+  height: 480
+  hfov_deg: 100.0
+  mount_body_m: [0.15, 0.0, 0.0]
+height:
+  source: fused                 # (differs) tilt-corrected rangefinder, aware of the deck's edge
+  platform_height_m: 0.5
+measurement:
+  compensate_tilt: true         # (differs) rotate the ray by roll and pitch instead of discarding (section 3.2)
+  max_tilt_deg: 30.0
+  use_clipped: false            # (differs) a platform cut by the image border gives no position
+prediction:                     # section 3.3.2
+  enabled: true
+  time_step_s: 0.1
+  path_time_s: 0.1
+  target_index: 1
+  q_model: white_noise          # (differs) filterpy's discrete white-noise acceleration model, scaled by dt
+  q: 0.5                        # acceleration variance, m^2/s^4
+  r: 0.01                       # (differs) measurement variance, m^2 (about 0.1 m std)
+  gate_sigma: 4.0               # (differs) reject outliers beyond 4 sigma
+  reset_after_s: 1.0            # (differs) re-initialise on re-acquisition after a 1 s loss
+control:                        # section 3.3.1, eq. 7: the paper's law and gains
+  kp_q: 0.7
+  kp_t: 0.002
+  ki_q: 0.2
+  ki_t: 0.002
+  tracking_height_m: 4.0
+  climb_mps: 1.0
+  descent_high_mps: 0.3
+  descent_low_mps: 2.0
+  descent_switch_m: 0.7
+  deadband_m: 0.0
+mission:                        # section 3.1
+  loss_timeout_s: 0.5
+  landing_error_max_m: 0.25
+  landing_error_below_m: 0.7
+cycles:                         # section 4.2.3
+  attempts: 50
+  land_after_s: 10.0
+  land_after: takeoff
+  rest_s: 1.0

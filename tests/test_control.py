@@ -1,0 +1,68 @@
+import math
+
+import pytest
+
+from companion.control import ControlConfig, HeightAdaptivePI, hold_height_vz, landing_vz
+
+PAPER = ControlConfig()
+
+
+def test_gains_follow_eq_7():
+    kp, ki = HeightAdaptivePI(PAPER).gains(4.0)
+    assert kp == pytest.approx(0.7 * math.exp(-0.008))
+    assert ki == pytest.approx(0.2 * math.exp(-0.008))
+
+
+def test_proportional_and_integral_action():
+    pi = HeightAdaptivePI(PAPER)
+    kp, ki = pi.gains(2.0)
+    u1 = pi.step((0.5, -0.2), 2.0, 0.1)
+    assert u1[0] == pytest.approx(kp * 0.5 + ki * 0.05)
+    assert u1[1] == pytest.approx(kp * -0.2 + ki * -0.02)
+
+
+def test_integral_removes_the_lag_of_a_moving_target():
+    # A target moving at 0.5 m/s, a UAV whose velocity is the command: the
+    # error must settle near zero thanks to the integral.
+    pi = HeightAdaptivePI(PAPER)
+    dt, x_uav = 0.05, 0.0
+    for k in range(int(60 / dt)):
+        x_target = 0.5 * k * dt
+        vx, _ = pi.step((x_target - x_uav, 0.0), 4.0, dt)
+        x_uav += vx * dt
+    assert abs(x_target - x_uav) < 0.05
+
+
+def test_anti_windup_bounds_the_integral_and_recovers_fast():
+    pi = HeightAdaptivePI(PAPER)
+    for _ in range(2000):
+        pi.step((5.0, 0.0), 4.0, 0.1)          # saturated for 200 s
+    u = pi.step((5.0, 0.0), 4.0, 0.1)
+    assert u[0] == pytest.approx(PAPER.v_max_mps)
+    steps = 0
+    while pi.step((-0.5, 0.0), 4.0, 0.1)[0] > 0:
+        steps += 1
+        assert steps < 200                     # an unbounded integral would take ~2000 steps
+    assert steps < 10                      # conditional integration: nothing to unwind
+
+
+def test_output_keeps_direction_under_the_limit():
+    pi = HeightAdaptivePI(PAPER)
+    u = pi.step((10.0, 10.0), 4.0, 0.0)
+    assert math.hypot(*u) == pytest.approx(2.0)
+    assert u[0] == pytest.approx(u[1])
+
+
+def test_deadband_ignores_small_errors():
+    pi = HeightAdaptivePI(ControlConfig(deadband_m=0.05))
+    assert pi.step((0.03, -0.04), 4.0, 0.1) == (0.0, 0.0)
+
+
+def test_descent_law_switches_at_0_7_m():
+    assert landing_vz(PAPER, 2.0) == 0.3
+    assert landing_vz(PAPER, 0.5) == 2.0
+
+
+def test_height_hold_is_limited():
+    assert hold_height_vz(PAPER, 10.0, 4.0) == PAPER.vz_max_mps      # far too high: descend at the limit
+    assert hold_height_vz(PAPER, 3.9, 4.0) == pytest.approx(-0.1)

@@ -1,0 +1,146 @@
+"""Every transition of the mission state machine (section 3.1, Figure 2)."""
+import dataclasses
+
+import pytest
+
+from companion.control import ControlConfig
+from companion.mission import (
+    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Mission, MissionConfig, MissionInputs, State,
+)
+
+CONTROL = ControlConfig()
+AIR = dict(armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR)
+
+
+def inputs(t, **kw) -> MissionInputs:
+    base = dict(t=t, signals=frozenset(), seen=True, measured_error_m=0.05, height_m=4.0, range_m=4.0,
+                alt_above_home_m=4.0, armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR,
+                v_uav_world=(0.5, 0.0), v_platform_world=(0.5, 0.0))
+    base.update(kw)
+    if "signals" in kw:
+        base["signals"] = frozenset(kw["signals"])
+    return MissionInputs(**base)
+
+
+def mission(state=State.TRACKING, **cfg) -> Mission:
+    m = Mission(MissionConfig(**cfg), CONTROL, state)
+    m.m.last_seen_t = 0.0
+    m.m.ready_to_land = state in (State.TRACKING, State.LANDING)
+    return m
+
+
+def test_takeoff_asks_for_guided_then_arming_then_nav_takeoff():
+    m = Mission(MissionConfig(), CONTROL)
+    ground = dict(seen=False, height_m=0.0, range_m=0.01, alt_above_home_m=0.0, landed_state=LANDED_ON_GROUND)
+    out = m.step(inputs(0.0, signals={"takeoff"}, armed=False, mode=0, **ground))
+    assert out.state == State.TAKING_OFF
+    assert [r.kind for r in out.requests] == ["set_mode"] and out.requests[0].value == "GUIDED"
+    assert out.vz_mps is None                               # no setpoints before the vehicle is airborne
+    out = m.step(inputs(0.1, armed=False, **ground))
+    assert [r.kind for r in out.requests] == ["arm"]
+    out = m.step(inputs(0.2, **ground))
+    assert [(r.kind, r.value) for r in out.requests] == [("takeoff", 4.0)]
+    assert m.step(inputs(0.3, **ground)).requests == ()      # not repeated before the retry time
+    assert [r.kind for r in m.step(inputs(1.3, **ground)).requests] == ["takeoff"]
+
+
+def test_airborne_takeoff_climbs_at_1_mps_following_the_platform_once_seen():
+    m = Mission(MissionConfig(), CONTROL, State.TAKING_OFF)
+    out = m.step(inputs(1.0, seen=False, height_m=1.0, alt_above_home_m=1.0))
+    assert out.vz_mps == -1.0 and not out.horizontal
+    out = m.step(inputs(1.1, seen=True, height_m=1.1, alt_above_home_m=1.1))
+    assert out.vz_mps == -1.0 and out.horizontal
+
+
+def test_nominal_height_reached_switches_to_tracking():
+    m = Mission(MissionConfig(), CONTROL, State.TAKING_OFF)
+    m.step(inputs(1.0, height_m=2.0))
+    assert m.step(inputs(2.0, height_m=3.9)).state == State.TRACKING
+
+
+def test_nominal_height_without_ever_seeing_the_platform_relocalizes():
+    m = Mission(MissionConfig(), CONTROL, State.TAKING_OFF)
+    assert m.step(inputs(5.0, seen=False, height_m=4.0)).state == State.RELOCALIZING
+
+
+def test_tracking_holds_the_nominal_height():
+    m = mission()
+    assert m.step(inputs(0.1, height_m=3.5)).vz_mps < 0       # too low: climb (negative is up)
+    assert m.step(inputs(0.2, height_m=4.5)).vz_mps > 0
+
+
+def test_land_signal_starts_landing_at_0_3_mps_then_2_mps_below_0_7_m():
+    m = mission()
+    out = m.step(inputs(0.1, signals={"land"}))
+    assert out.state == State.LANDING and out.vz_mps == 0.3 and out.horizontal
+    assert m.step(inputs(0.2, height_m=0.6, range_m=0.6)).vz_mps == 2.0
+
+
+def test_loss_for_more_than_half_a_second_relocalizes_from_tracking_and_landing():
+    for state in (State.TRACKING, State.LANDING):
+        m = mission(state)
+        assert m.step(inputs(0.4, seen=False)).state == state
+        out = m.step(inputs(0.6, seen=False))
+        assert out.state == State.RELOCALIZING
+        assert out.vz_mps == -1.0 and not out.horizontal       # climb, horizontal control off
+
+
+def test_large_error_close_to_the_deck_relocalizes():
+    m = mission(State.LANDING)
+    assert m.step(inputs(0.1, range_m=0.9, height_m=0.9, measured_error_m=0.4)).state == State.LANDING
+    assert m.step(inputs(0.2, range_m=0.6, height_m=0.6, measured_error_m=0.2)).state == State.LANDING
+    assert m.step(inputs(0.3, range_m=0.6, height_m=0.6, measured_error_m=0.3)).state == State.RELOCALIZING
+
+
+def test_relocalizing_returns_to_tracking_when_seen_and_lands_only_after_reaching_4_m_again():
+    m = mission(State.RELOCALIZING)
+    assert m.step(inputs(1.0, seen=True, height_m=2.0)).state == State.TRACKING
+    assert m.step(inputs(1.1, signals={"land"}, height_m=2.5)).state == State.TRACKING   # not yet
+    m.step(inputs(1.2, height_m=4.0))
+    assert m.step(inputs(1.3, signals={"land"}, height_m=4.0)).state == State.LANDING
+
+
+def test_relocalization_ceiling_holds_and_reports_lost():
+    m = mission(State.RELOCALIZING, relocalize_ceiling_m=8.0)
+    out = m.step(inputs(1.0, seen=False, height_m=8.1))
+    assert out.lost and out.vz_mps == 0.0
+    assert any("lost" in e for e in out.events)
+    out = m.step(inputs(2.0, seen=True, height_m=8.1))
+    assert out.state == State.TRACKING and not out.lost
+
+
+def test_touchdown_on_a_deck_moving_at_constant_speed():
+    m = mission(State.LANDING)
+    deck = dict(seen=False, range_m=0.01, height_m=0.01, v_uav_world=(0.5, 0.02), v_platform_world=(0.5, 0.0))
+    assert m.step(inputs(1.0, **deck)).state == State.LANDING            # low, but not yet persistently
+    assert m.step(inputs(1.4, **deck)).state == State.LANDING            # the autopilot's land detector is not done
+    out = m.step(inputs(2.0, landed_state=LANDED_ON_GROUND, **deck))
+    assert out.state == State.LANDED
+    assert [r.kind for r in out.requests] == ["disarm"]                  # at once: stay on the deck
+
+
+def test_touchdown_refused_when_the_uav_is_not_moving_with_the_platform():
+    m = mission(State.LANDING)
+    ground = dict(seen=False, range_m=0.01, height_m=0.01, landed_state=LANDED_ON_GROUND,
+                  v_uav_world=(0.0, 0.0), v_platform_world=(0.5, 0.0))
+    m.step(inputs(1.0, **ground))
+    assert m.step(inputs(2.0, **ground)).state == State.LANDING
+
+
+def test_the_loss_timer_is_suspended_on_the_deck():
+    m = mission(State.LANDING)
+    out = m.step(inputs(3.0, seen=False, range_m=0.01, height_m=0.01))
+    assert out.state == State.LANDING
+
+
+def test_abort_during_landing_goes_back_to_tracking():
+    m = mission(State.LANDING)
+    out = m.step(inputs(0.1, signals={"abort"}, height_m=2.0, range_m=2.0))
+    assert out.state == State.TRACKING and out.vz_mps < 0
+
+
+def test_landed_keeps_asking_to_disarm_while_armed_on_the_ground():
+    m = Mission(MissionConfig(), CONTROL)
+    out = m.step(inputs(0.0, landed_state=LANDED_ON_GROUND, seen=False, range_m=0.01))
+    assert [r.kind for r in out.requests] == ["disarm"]
+    assert out.vz_mps is None

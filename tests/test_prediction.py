@@ -1,0 +1,78 @@
+import math
+
+import numpy as np
+import pytest
+
+from companion.prediction import PlatformPredictor, PredictionConfig
+
+PAPER = PredictionConfig()
+DEFAULT = PredictionConfig(q_model="white_noise", q=0.5, r=0.01, gate_sigma=4.0, reset_after_s=1.0)
+
+
+def feed_line(pred, v=(0.5, 0.0), seconds=10.0, rate=30.0, noise=0.05, seed=0, t0=0.0):
+    rng = np.random.default_rng(seed)
+    t = t0
+    for _ in range(int(seconds * rate)):
+        t += 1 / rate
+        pred.update(t, (v[0] * t + noise * rng.standard_normal(), v[1] * t + noise * rng.standard_normal()))
+    return t
+
+
+@pytest.mark.parametrize("config", [PAPER, DEFAULT], ids=["paper", "default"])
+def test_converges_on_a_point_moving_at_constant_velocity(config):
+    pred = PlatformPredictor(config)
+    t = feed_line(pred, v=(0.5, -0.2))
+    est = pred.estimate(t)
+    assert est.v_world[0] == pytest.approx(0.5, abs=0.1)
+    assert est.v_world[1] == pytest.approx(-0.2, abs=0.1)
+    assert est.p_world[0] == pytest.approx(0.5 * t, abs=0.1)
+
+
+def test_paper_path_has_current_and_one_point_0_1_s_ahead():
+    pred = PlatformPredictor(PAPER)
+    t = feed_line(pred, noise=0.0)
+    est = pred.estimate(t)
+    assert len(est.path_world) == 2
+    assert est.target_world[0] - est.path_world[0][0] == pytest.approx(0.05, abs=0.005)   # 0.5 m/s * 0.1 s
+
+
+def test_default_is_smoother_than_the_paper_on_noisy_measurements():
+    errs = {}
+    for name, cfg in (("paper", PAPER), ("default", DEFAULT)):
+        pred = PlatformPredictor(cfg)
+        rng = np.random.default_rng(1)
+        e = []
+        for k in range(600):
+            t = k / 60
+            pred.update(t, (0.5 * t + 0.1 * rng.standard_normal(), 0.1 * rng.standard_normal()))
+            if k > 120:
+                e.append(pred.estimate(t).p_world[0] - 0.5 * t)
+        errs[name] = float(np.sqrt(np.mean(np.square(e))))
+    assert errs["default"] < 0.7 * errs["paper"]
+
+
+def test_gating_rejects_an_outlier():
+    pred = PlatformPredictor(DEFAULT)
+    t = feed_line(pred, noise=0.02)
+    assert not pred.update(t + 0.03, (100.0, 100.0))
+    assert pred.rejected == 1
+    assert pred.estimate(t + 0.03).p_world[0] == pytest.approx(0.5 * (t + 0.03), abs=0.1)
+
+
+def test_reset_after_a_long_gap_starts_from_the_new_measurement():
+    pred = PlatformPredictor(DEFAULT)
+    t = feed_line(pred, noise=0.0)
+    pred.update(t + 3.0, (50.0, 50.0))      # far beyond the gate: accepted only because of the reset
+    assert pred.estimate(t + 3.0).p_world == pytest.approx((50.0, 50.0))
+
+
+def test_estimate_propagates_to_the_asked_time():
+    pred = PlatformPredictor(PAPER)
+    t = feed_line(pred, noise=0.0)
+    ahead = pred.estimate(t + 1.0)
+    assert ahead.p_world[0] == pytest.approx(0.5 * (t + 1.0), abs=0.05)
+
+
+def test_invalid_target_index_is_refused():
+    with pytest.raises(ValueError, match="target_index"):
+        PredictionConfig(target_index=3)
