@@ -1,0 +1,37 @@
+import math
+
+import pytest
+
+from companion.height import HeightConfig, height_above_deck
+
+FUSED, RAW = HeightConfig(), HeightConfig(source="rangefinder")
+
+
+def test_beam_on_the_deck_reads_the_height_above_the_deck():
+    h = height_above_deck(FUSED, 4.0, 0.05, 0.0, 0.0, alt_above_home_m=4.03)
+    assert h.height_m == pytest.approx(4.0) and h.source == "deck"
+
+
+def test_beam_beside_the_deck_reads_the_ground_and_is_corrected():
+    h = height_above_deck(FUSED, 4.5, 0.05, 0.0, 0.0, alt_above_home_m=3.98)
+    assert h.height_m == pytest.approx(4.0) and h.source == "ground"
+
+
+def test_the_paper_takes_the_raw_reading_and_jumps_at_the_edge():
+    assert height_above_deck(RAW, 4.5, 0.05, 0.0, 0.0, 3.98).height_m == 4.5
+
+
+def test_tilt_is_corrected():
+    h = height_above_deck(FUSED, 4.0 / math.cos(0.2), 0.05, 0.2, 0.0, alt_above_home_m=4.0)
+    assert h.height_m == pytest.approx(4.0)
+
+
+def test_stale_rangefinder_falls_back_to_altitude_above_home():
+    h = height_above_deck(FUSED, 4.0, 1.0, 0.0, 0.0, alt_above_home_m=3.7)
+    assert h.height_m == 3.7 and h.source == "altitude"
+    assert height_above_deck(RAW, 4.0, 1.0, 0.0, 0.0, 3.7) is None
+
+
+def test_unknown_source_is_refused():
+    with pytest.raises(ValueError, match="source"):
+        HeightConfig(source="baro")
