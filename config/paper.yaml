@@ -8,6 +8,10 @@ camera:                         # tum_simulator's AR.Drone bottom camera
   height: 480
   hfov_deg: 100.0
   mount_body_m: [0.15, 0.0, 0.0]
+detection:                      # section 3.2, Algorithm 1: HSV mask, blur, Canny, Hough, polygon, moment centroid
+  method: hough
+  centroid: moments             # first-order moment of area (biased under perspective)
+  split_shaded_sides: false     # the paper's mask keeps every red pixel, box sides included
 height:
   source: rangefinder           # section 3.2: Z is known beforehand (the AR.Drone's sonar altitude)
   platform_height_m: 0.5

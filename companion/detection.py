@@ -1,0 +1,593 @@
+"""Finds the red square deck in a downward camera frame and returns its image centroid.
+
+Palafox et al. 2019, section 3.2, Algorithm 1: BGR -> HSV, red colour mask,
+Gaussian blur, Canny edges, Hough line transform, polygon fitting, centroid
+from the first-order moment of area. Two routes share everything but the
+polygon fitting:
+
+* ``method="hough"`` is the paper's: the sides of the quadrilateral come from
+  ``cv2.HoughLinesP`` segments on the Canny edges of the blurred mask,
+  grouped into four sides whose lines are intersected (see ``_fit_by_hough``).
+  That is polygon fitting *from the lines*, as step 8 reads; the alternative
+  of approxPolyDP on the segments' endpoints would put the corners where the
+  segments stop short of the blur-rounded corners, pixels inside the true ones.
+* ``method="contours"`` is what the authors' published code did instead: the
+  outline of the blurred mask (``cv2.findContours``) reduced to four vertices
+  by ``cv2.approxPolyDP``.
+
+Both then refine each side with a total-least-squares line through the
+boundary points between its two corners (contour points, or Canny edge pixels)
+and intersect adjacent sides, which gives sub-pixel corners even though the
+blur rounds the corners off.
+
+Centroid: the paper's first-order moment of area of the polygon
+(``centroid="moments"``) is the centre of the *image* of the square, which
+under perspective is not the image of the square's centre. Perspective maps
+lines to lines, and the centre of a square is where its diagonals cross, so
+the crossing of the image quadrilateral's diagonals (``centroid="diagonals"``)
+is the projection of the deck's centre exactly, at any tilt.
+
+Pixel convention (OpenCV's, as ``sitl_mock.camera``): integer (u, v) is the
+centre of pixel ``img[v, u]``, so pixel indices are coordinates as they are.
+Two boundary-point sources need a correction to sit on the mask's edge
+itself: contour points are the outermost mask pixels' centres (half a pixel
+inside), and Canny's pixels are moved to the gradient peak (see
+``_subpixel_edge_points``).
+
+The box's side faces are the same red, only darker (lit from above), and at
+an oblique view they join the top face into one blob. When a red blob's
+brightness (HSV value) is clearly two-level, only the bright level is kept
+(``split_shaded_sides``), so the quadrilateral is the deck top, whose centre is
+the landing point. The split is Otsu's threshold on the blob's value
+histogram, applied only if the two classes are well separated: a fixed ratio
+to the brightest level fails once the top saturates in bright light.
+
+Pure: no I/O, no clocks; a frame in, a ``Detection`` (or None) out.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import cv2
+import numpy as np
+
+METHODS = ("contours", "hough")
+CENTROIDS = ("diagonals", "moments")
+
+_MAX_HUE = 180  # OpenCV's 8-bit hue runs 0..179 (degrees / 2)
+_MASK_ON = 255
+
+
+@dataclass(frozen=True)
+class DetectionConfig:
+    """Every threshold of the deck detector (built from YAML by ``companion.config``)."""
+
+    method: str = "contours"
+    centroid: str = "diagonals"
+    # Red wraps around hue 0: keep hue <= hue_low_max or hue >= hue_high_min (OpenCV 0..179).
+    hue_low_max: int = 10
+    hue_high_min: int = 170
+    sat_min: int = 120
+    val_min: int = 50
+    open_kernel_px: int = 3  # morphological opening of the red mask; 1 disables it
+    # The deck top is the brightest red of its blob; the sides are shaded (the
+    # simulator draws them at 0.7 of the top). A blob is split at Otsu's value
+    # threshold when both classes' separation and contrast (see _otsu_u8) reach these.
+    split_shaded_sides: bool = True
+    split_min_separation: float = 5.0
+    split_min_contrast: float = 0.08
+    # Algorithm 1 step 5, on the mask of one blob. The contours route re-thresholds
+    # the blur at half, which smooths pixel-noise jaggies without moving straight edges.
+    blur_kernel_px: int = 5
+    blur_sigma_px: float = 1.0
+    canny_low: float = 50.0
+    canny_high: float = 150.0
+    hough_rho_px: float = 1.0
+    hough_theta_rad: float = math.radians(1.0)
+    hough_threshold: int = 15
+    hough_min_line_length_px: float = 8.0
+    hough_max_line_gap_px: float = 4.0
+    # A segment whose normal is further than this from its side's is not part of the side (e.g. a rounded corner).
+    hough_side_angle_tol_rad: float = math.radians(25.0)
+    approx_epsilon_frac: float = 0.04  # of the outline's perimeter
+    # Side refinement: boundary points within inlier_px of a side, leaving out trim_frac of it at each corner.
+    side_fit_inlier_px: float = 2.5
+    side_fit_trim_frac: float = 0.12
+    # Shape rejection.
+    min_area_px: int = 150
+    max_blobs: int = 6  # only the largest red blobs are examined, which bounds the time on a very red frame
+    max_side_ratio: float = 2.0  # longest / shortest side of the quadrilateral
+    max_diagonal_ratio: float = 1.6  # longer / shorter diagonal (a rhombus is not a square)
+    require_convex: bool = True
+    min_fill_ratio: float = 0.9  # mask pixels vs. quadrilateral area, either way round
+    area_tolerance: float = 2.0  # with an expected area: keep expected / tol <= area <= expected * tol
+    border_margin_px: int = 2
+    clipped_confidence_scale: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
+        if self.centroid not in CENTROIDS:
+            raise ValueError(f"centroid: must be one of {CENTROIDS}, got {self.centroid!r}")
+        types = {f.name: f.type for f in fields(self)}
+        for name, kind in types.items():
+            value = getattr(self, name)
+            expected = {"int": int, "float": (int, float), "bool": bool, "str": str}[kind]
+            if not isinstance(value, expected) or (kind != "bool" and isinstance(value, bool)):
+                raise ValueError(f"{name}: must be a {kind}, got {value!r}")
+        _check_range("hue_low_max", self.hue_low_max, 0, _MAX_HUE - 1)
+        _check_range("hue_high_min", self.hue_high_min, self.hue_low_max + 1, _MAX_HUE)
+        _check_range("sat_min", self.sat_min, 0, 255)
+        _check_range("val_min", self.val_min, 0, 255)
+        _check_range("open_kernel_px", self.open_kernel_px, 1, 31)
+        _check_range("split_min_separation", self.split_min_separation, 0.0, 1e3)
+        _check_range("split_min_contrast", self.split_min_contrast, 0.0, 1.0)
+        if self.blur_kernel_px < 1 or self.blur_kernel_px % 2 == 0:
+            raise ValueError(f"blur_kernel_px: must be an odd integer >= 1 (1 = no blur), got {self.blur_kernel_px}")
+        _check_range("blur_sigma_px", self.blur_sigma_px, 0.0, 50.0)
+        _check_range("canny_low", self.canny_low, 0.0, 1e4)
+        _check_range("canny_high", self.canny_high, self.canny_low, 1e4)
+        _check_range("hough_rho_px", self.hough_rho_px, 0.1, 10.0)
+        _check_range("hough_theta_rad", self.hough_theta_rad, 1e-3, math.radians(10.0))
+        _check_range("hough_threshold", self.hough_threshold, 1, 10_000)
+        _check_range("hough_min_line_length_px", self.hough_min_line_length_px, 1.0, 1e4)
+        _check_range("hough_max_line_gap_px", self.hough_max_line_gap_px, 0.0, 1e4)
+        _check_range("hough_side_angle_tol_rad", self.hough_side_angle_tol_rad, math.radians(1.0), math.radians(44.0))
+        _check_range("approx_epsilon_frac", self.approx_epsilon_frac, 1e-3, 0.2)
+        _check_range("side_fit_inlier_px", self.side_fit_inlier_px, 0.5, 20.0)
+        _check_range("side_fit_trim_frac", self.side_fit_trim_frac, 0.0, 0.4)
+        _check_range("min_area_px", self.min_area_px, 16, 10**8)
+        _check_range("max_blobs", self.max_blobs, 1, 1000)
+        _check_range("max_side_ratio", self.max_side_ratio, 1.0, 100.0)
+        _check_range("max_diagonal_ratio", self.max_diagonal_ratio, 1.0, 100.0)
+        _check_range("min_fill_ratio", self.min_fill_ratio, 0.0, 1.0)
+        if not self.area_tolerance > 1.0:
+            raise ValueError(f"area_tolerance: must be a ratio > 1, got {self.area_tolerance}")
+        _check_range("border_margin_px", self.border_margin_px, 0, 100)
+        _check_range("clipped_confidence_scale", self.clipped_confidence_scale, 0.0, 1.0)
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not lo <= value <= hi:
+        raise ValueError(f"{name}: must be in [{lo}, {hi}], got {value}")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The deck as seen in one frame (pixels, OpenCV convention: (u, v) = (column, row)).
+
+    corners_px: the deck top's corners, clockwise on screen starting from the one
+        nearest the image's top-left (smallest u + v). For a clipped detection
+        they are the minimum-area rectangle around the *visible* part instead.
+    area_px: red deck-top pixels counted in the mask (the visible part if clipped).
+    confidence: fill x squareness x area agreement, each in 0..1 (see
+        ``PlatformDetector``), times ``clipped_confidence_scale`` if clipped.
+    clipped: the deck top comes within ``border_margin_px`` of the image border,
+        so part of it may be cut off: centroid_px is then the centre of the
+        visible part (biased towards the image inside) whatever the centroid
+        mode, and corners_px are not the deck's corners.
+    """
+
+    centroid_px: tuple[float, float]
+    corners_px: tuple[tuple[float, float], ...]
+    area_px: float
+    confidence: float
+    clipped: bool
+    method: str
+
+
+class PlatformDetector:
+    """Algorithm 1 of Palafox et al. 2019 on one BGR frame; see the module docstring.
+
+    Candidates are the connected red blobs (deck top level only). An unclipped
+    candidate must fit a convex quadrilateral with sides and diagonals close
+    to equal, that its mask fills; its confidence is
+    ``fill * (1 / side_ratio) * area_agreement``, where fill = min(mask / quad,
+    quad / mask) area and area_agreement = 1 - |ln(area / expected)| / ln(area_tolerance)
+    (1 without an expected area). A clipped candidate (touching the border)
+    must be convex (mask / hull area >= min_fill_ratio) and, with an expected
+    area, not larger than it allows; its shape cannot be checked, so it is
+    kept only as a clipped, low-confidence detection.
+
+    Choice among candidates: an unclipped one beats a clipped one; then the
+    highest confidence if the expected area is given, else the largest (the
+    deck is above the ground, so it looks larger than a same-sized red thing
+    lying on it).
+
+    A deck so close that it touches all four image borders is not detected
+    (None): nothing in the frame then says where its centre is.
+    """
+
+    def __init__(self, config: DetectionConfig | None = None):
+        self.config = config if config is not None else DetectionConfig()
+        c = self.config
+        self._hue_ranges = (
+            (np.array([0, c.sat_min, c.val_min], np.uint8), np.array([c.hue_low_max, 255, 255], np.uint8)),
+            (np.array([c.hue_high_min, c.sat_min, c.val_min], np.uint8), np.array([_MAX_HUE, 255, 255], np.uint8)),
+        )
+        self._open_kernel = np.ones((c.open_kernel_px, c.open_kernel_px), np.uint8) if c.open_kernel_px > 1 else None
+        # Room around a blob's bounding box for the blur and Canny to see its outside.
+        self._pad_px = c.blur_kernel_px // 2 + 2
+
+    def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None) -> Detection | None:
+        """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content)."""
+        if not _is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
+            return None
+        hsv = cv2.cvtColor(bgr_frame, cv2.COLOR_BGR2HSV)
+        red = cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
+        if self._open_kernel is not None:
+            # Drops red specks (a noisy or textured frame would give thousands of blobs) yet keeps
+            # the straight sides of a large convex blob exactly: every edge pixel lies in some inner square.
+            red = cv2.morphologyEx(red, cv2.MORPH_OPEN, self._open_kernel)
+        # Outlines, not connected-component labels: on a mostly empty mask this is ~30x faster.
+        blobs, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        areas = [cv2.contourArea(b) for b in blobs]
+        largest = sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: self.config.max_blobs]
+        best, best_key = None, None
+        for i in largest:
+            if areas[i] < self.config.min_area_px:
+                break
+            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px):
+                key = (not candidate.clipped, candidate.area_px if expected_area_px is None else candidate.confidence)
+                if best_key is None or key > best_key:
+                    best, best_key = candidate, key
+        return best
+
+    # ---- one red blob ---------------------------------------------------
+
+    def _blob_candidates(self, hsv, red, blob, expected_area_px):
+        """Detections for the deck-top-level parts of one red blob."""
+        c = self.config
+        height, width = red.shape
+        roi, offset = self._roi(cv2.boundingRect(blob), width, height)
+        # The blob's own pixels (holes filled): another blob may share the box.
+        inside = np.zeros(red[roi].shape, np.uint8)
+        cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+        top = cv2.bitwise_and(red[roi], inside)
+        if c.split_shaded_sides:
+            val = hsv[roi][..., 2]
+            threshold, separation, contrast = _otsu_u8(val[top > 0])
+            if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
+                top[val <= threshold] = 0
+        parts, _ = cv2.findContours(top, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        for part in parts:
+            px, py, pw, ph = cv2.boundingRect(part)
+            touches = (
+                offset[0] + px <= c.border_margin_px,
+                offset[1] + py <= c.border_margin_px,
+                offset[0] + px + pw - 1 >= width - 1 - c.border_margin_px,
+                offset[1] + py + ph - 1 >= height - 1 - c.border_margin_px,
+            )
+            if all(touches) or cv2.contourArea(part) < c.min_area_px:
+                continue
+            mask = np.zeros_like(top)
+            cv2.drawContours(mask, [part], 0, _MASK_ON, cv2.FILLED)
+            area = float(cv2.countNonZero(mask))
+            if any(touches):
+                detection = self._clipped(mask, part, area, offset, expected_area_px)
+            else:
+                detection = self._whole(mask, area, offset, expected_area_px)
+            if detection is not None:
+                yield detection
+
+    def _roi(self, rect, width, height) -> tuple[tuple[slice, slice], np.ndarray]:
+        """The blob's bounding box grown by the blur/Canny margin (clamped to the image), and its top-left (u, v)."""
+        x, y, w, h = rect
+        x0, y0 = max(x - self._pad_px, 0), max(y - self._pad_px, 0)
+        x1, y1 = min(x + w + self._pad_px, width), min(y + h + self._pad_px, height)
+        return (slice(y0, y1), slice(x0, x1)), np.array([x0, y0], float)
+
+    def _whole(self, mask, area, offset, expected_area_px) -> Detection | None:
+        """A blob clear of the border: fit the quadrilateral, check the shape, take the centroid."""
+        c = self.config
+        if expected_area_px is not None and not 1.0 / c.area_tolerance <= area / expected_area_px <= c.area_tolerance:
+            return None
+        blurred = cv2.GaussianBlur(mask, (c.blur_kernel_px, c.blur_kernel_px), c.blur_sigma_px)
+        fit = _fit_by_contour(blurred, c) if c.method == "contours" else _fit_by_hough(blurred, mask, c)
+        if fit is None:
+            return None
+        corners = _order_clockwise(fit)
+        shape_score = _shape_score(corners, area, c)
+        if shape_score is None:
+            return None
+        centroid = _diagonal_crossing(corners) if c.centroid == "diagonals" else _polygon_centroid(corners)
+        if centroid is None:
+            return None
+        return Detection(
+            centroid_px=_pair(centroid + offset),
+            corners_px=tuple(_pair(p) for p in corners + offset),
+            area_px=area,
+            confidence=shape_score * _area_agreement(area, expected_area_px, c),
+            clipped=False,
+            method=c.method,
+        )
+
+    def _clipped(self, mask, outline, area, offset, expected_area_px) -> Detection | None:
+        """A blob cut by the border: keep it if convex, report the visible part."""
+        c = self.config
+        if expected_area_px is not None and area > expected_area_px * c.area_tolerance:
+            return None
+        solidity = area / max(cv2.contourArea(cv2.convexHull(outline)), 1.0)
+        if c.require_convex and solidity < c.min_fill_ratio:
+            return None
+        m = cv2.moments(mask, binaryImage=True)
+        centroid = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+        box = _order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
+        # Only "not larger than expected" can be checked: a visible part is smaller than the deck.
+        too_large = expected_area_px is not None and area > expected_area_px
+        agreement = _area_agreement(area, expected_area_px, c) if too_large else 1.0
+        return Detection(
+            centroid_px=_pair(centroid + offset),
+            corners_px=tuple(_pair(p) for p in box + offset),
+            area_px=area,
+            confidence=min(solidity, 1.0) * agreement * c.clipped_confidence_scale,
+            clipped=True,
+            method=c.method,
+        )
+
+
+# ---- quadrilateral fitting ------------------------------------------------
+
+
+def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+    """Published-code route: outline of the re-thresholded blurred mask, approxPolyDP to 4, sides refined."""
+    _, binary = cv2.threshold(blurred, _MASK_ON // 2, _MASK_ON, cv2.THRESH_BINARY)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    outline = max(contours, key=cv2.contourArea)
+    approx = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
+    if len(approx) != 4:
+        return None
+    # Contour points are the centres of the outermost mask pixels, half a pixel inside the mask's edge.
+    return _refine_sides(approx.reshape(4, 2).astype(float), outline.reshape(-1, 2).astype(float), c, outward_px=0.5)
+
+
+def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+    """Paper route: Canny edges, HoughLinesP segments grouped into four sides, adjacent sides intersected.
+
+    Grouping: each segment's outward normal (pointing away from the blob's
+    centre) is compared with the square's four side normals, found as the
+    length-weighted circular mean of 4 x normal angle (the four sides of a square
+    are 90 deg apart, so 4 x angle folds them onto one direction). This stays
+    right under the mild perspective of a tilted camera, where opposite sides
+    are not parallel, and needs no guess of how many segments a side breaks into.
+    """
+    edges = cv2.Canny(blurred, c.canny_low, c.canny_high)
+    segments = cv2.HoughLinesP(
+        edges,
+        c.hough_rho_px,
+        c.hough_theta_rad,
+        c.hough_threshold,
+        minLineLength=c.hough_min_line_length_px,
+        maxLineGap=c.hough_max_line_gap_px,
+    )
+    if segments is None or len(segments) < 4:
+        return None
+    seg = segments.reshape(-1, 4).astype(float)
+    a, b = seg[:, :2], seg[:, 2:]
+    length = np.hypot(*(b - a).T)
+    m = cv2.moments(mask, binaryImage=True)
+    centre = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+    direction = (b - a) / length[:, None]
+    normal = np.column_stack((-direction[:, 1], direction[:, 0]))
+    outward = np.sign(np.sum(normal * (0.5 * (a + b) - centre), axis=1))
+    normal *= np.where(outward == 0.0, 1.0, outward)[:, None]
+    angle = np.arctan2(normal[:, 1], normal[:, 0])
+    phase = math.atan2(np.sum(length * np.sin(4.0 * angle)), np.sum(length * np.cos(4.0 * angle))) / 4.0
+    steps = (angle - phase) / (math.pi / 2.0)
+    side = np.round(steps).astype(int) % 4
+    deviation = np.abs(steps - np.round(steps)) * (math.pi / 2.0)
+    lines = []
+    for k in range(4):
+        members = (side == k) & (deviation <= c.hough_side_angle_tol_rad)
+        if not members.any():
+            return None
+        points = np.concatenate((a[members], b[members]))
+        weights = np.concatenate((length[members], length[members]))
+        lines.append(_tls_line(points, weights))
+    corners = _intersect_adjacent(lines)
+    if corners is None:
+        return None
+    return _refine_sides(corners, _subpixel_edge_points(blurred, edges), c, outward_px=0.0)
+
+
+def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Canny edge pixels moved to the gradient-magnitude peak: N x 2 (u, v).
+
+    The blurred binary mask's edge lies midway between two pixels, so the
+    magnitudes there tie and Canny's non-maximum suppression always keeps the
+    lower-index one: a -0.5 px shift of axis-aligned sides. A parabola through
+    the magnitudes at the pixel and its two neighbours along the gradient's
+    dominant axis puts the point back on the edge (Devernay 1995, sub-pixel
+    non-maximum suppression).
+    """
+    img = blurred.astype(np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    magnitude = cv2.magnitude(gx, gy)
+    ys, xs = np.nonzero(edges)
+    along_u = np.abs(gx[ys, xs]) >= np.abs(gy[ys, xs])
+    du, dv = along_u.astype(int), (~along_u).astype(int)
+    h, w = magnitude.shape
+    before = magnitude[np.clip(ys - dv, 0, h - 1), np.clip(xs - du, 0, w - 1)]
+    here = magnitude[ys, xs]
+    after = magnitude[np.clip(ys + dv, 0, h - 1), np.clip(xs + du, 0, w - 1)]
+    curvature = before - 2.0 * here + after
+    safe = np.where(curvature < 0.0, curvature, -1.0)
+    offset = np.where(curvature < 0.0, np.clip(0.5 * (before - after) / safe, -0.5, 0.5), 0.0)
+    return np.column_stack((xs + offset * du, ys + offset * dv))
+
+
+def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
+    """Re-fit each side to the boundary points along it (trimmed at the rounded corners), move it outward_px
+    away from the centre, and re-intersect."""
+    centre = corners.mean(axis=0)
+    lines = []
+    for i in range(4):
+        p, q = corners[i], corners[(i + 1) % 4]
+        side = q - p
+        side_len = float(np.hypot(*side))
+        if side_len < 2.0:
+            return None
+        along = (boundary - p) @ side / side_len**2
+        across = np.abs((boundary - p) @ np.array([-side[1], side[0]])) / side_len
+        near = (across <= c.side_fit_inlier_px) & (along >= c.side_fit_trim_frac) & (along <= 1.0 - c.side_fit_trim_frac)
+        if np.count_nonzero(near) < 2:
+            return None
+        line = _tls_line(boundary[near], np.ones(np.count_nonzero(near)))
+        if line[:2] @ centre + line[2] > 0.0:
+            line = -line  # orient the normal outwards, so +outward_px grows the quadrilateral
+        lines.append(line - np.array([0.0, 0.0, outward_px]))
+    return _intersect_adjacent(lines)
+
+
+def _tls_line(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Homogeneous line (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, minimising weighted squared distances.
+
+    The direction is the scatter matrix's major axis, in closed form for 2 x 2.
+    """
+    mean = weights @ points / weights.sum()
+    d = points - mean
+    sxx, syy, sxy = weights @ (d[:, 0] ** 2), weights @ (d[:, 1] ** 2), weights @ (d[:, 0] * d[:, 1])
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    a, b = -math.sin(theta), math.cos(theta)
+    return np.array([a, b, -(a * mean[0] + b * mean[1])])
+
+
+def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
+    """Corner i = side i x side i+1 (sides in order around the polygon); None if two are near parallel."""
+    corners = []
+    for i in range(4):
+        x, y, w = _cross3(lines[i], lines[(i + 1) % 4])
+        if abs(w) < 1e-6:
+            return None
+        corners.append((x / w, y / w))
+    return np.array(corners)
+
+
+# ---- quadrilateral geometry -------------------------------------------------
+
+
+def _order_clockwise(corners: np.ndarray) -> np.ndarray:
+    """Clockwise on screen (v points down, so that is increasing atan2(v, u)), from the smallest u + v."""
+    centre = corners.mean(axis=0)
+    order = np.argsort(np.arctan2(corners[:, 1] - centre[1], corners[:, 0] - centre[0]))
+    ordered = corners[order]
+    return np.roll(ordered, -int(np.argmin(ordered.sum(axis=1))), axis=0)
+
+
+def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> float | None:
+    """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one."""
+    edges = np.roll(corners, -1, axis=0) - corners
+    turns = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    if c.require_convex and not (np.all(turns > 0.0) or np.all(turns < 0.0)):
+        return None
+    sides = np.hypot(edges[:, 0], edges[:, 1])
+    diagonals = np.hypot(*(corners[2] - corners[0])), np.hypot(*(corners[3] - corners[1]))
+    if sides.min() <= 0.0 or min(diagonals) <= 0.0:
+        return None
+    side_ratio = sides.max() / sides.min()
+    if side_ratio > c.max_side_ratio or max(diagonals) / min(diagonals) > c.max_diagonal_ratio:
+        return None
+    quad_area = _polygon_area(corners)
+    fill = min(area_px / quad_area, quad_area / area_px) if quad_area > 0.0 else 0.0
+    if fill < c.min_fill_ratio:
+        return None
+    return fill / side_ratio
+
+
+def _polygon_area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
+
+
+def _polygon_centroid(poly: np.ndarray) -> np.ndarray | None:
+    """First-order moment of area over area (Algorithm 1, step 9), by the shoelace formula."""
+    x, y = poly[:, 0], poly[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    twice_area = float(cross.sum())
+    if abs(twice_area) < 1e-9:
+        return None
+    return np.array([np.sum((x + np.roll(x, -1)) * cross), np.sum((y + np.roll(y, -1)) * cross)]) / (3.0 * twice_area)
+
+
+def _diagonal_crossing(corners: np.ndarray) -> np.ndarray | None:
+    """Where corner 0-2 meets corner 1-3: the projection of a planar square's centre under any perspective."""
+    h = [(p[0], p[1], 1.0) for p in corners]
+    x, y, w = _cross3(_cross3(h[0], h[2]), _cross3(h[1], h[3]))
+    if abs(w) < 1e-9:
+        return None
+    return np.array([x / w, y / w])
+
+
+def _area_agreement(area_px: float, expected_area_px: float | None, c: DetectionConfig) -> float:
+    if expected_area_px is None:
+        return 1.0
+    return max(0.0, 1.0 - abs(math.log(area_px / expected_area_px)) / math.log(c.area_tolerance))
+
+
+# ---- small helpers ----------------------------------------------------------
+
+
+def _is_bgr8(frame: object) -> bool:
+    return (
+        isinstance(frame, np.ndarray)
+        and frame.dtype == np.uint8
+        and frame.ndim == 3
+        and frame.shape[2] == 3
+        and frame.shape[0] >= 2
+        and frame.shape[1] >= 2
+    )
+
+
+def _otsu_u8(values: np.ndarray) -> tuple[int, float, float]:
+    """Otsu's threshold t of uint8 values (classes <= t and > t), the classes' separation and contrast.
+
+    Separation = (median_high - median_low) / mean of the classes' median absolute
+    deviations: medians, because the anti-aliased rim pixels (red mixed with the
+    ground) form a long dark tail that would inflate a standard deviation. A
+    single Gaussian level scores ~3.3, a uniform ramp ~3.9. Contrast =
+    (median_high - median_low) / median_high, which stays small when a
+    saturated top is split in its own noise.
+    """
+    counts = np.bincount(values, minlength=256).astype(float)
+    levels = np.arange(256.0)
+    w_low = np.cumsum(counts) / values.size
+    mu_low_sum = np.cumsum(counts * levels) / values.size
+    mu_total = mu_low_sum[-1]
+    w_both = w_low * (1.0 - w_low)
+    between = np.zeros(256)
+    ok = w_both > 1e-12
+    between[ok] = (mu_total * w_low[ok] - mu_low_sum[ok]) ** 2 / w_both[ok]
+    t = int(np.argmax(between))
+    if not ok[t]:
+        return 255, 0.0, 0.0  # a single value: nothing to split
+    low, high = counts.copy(), counts.copy()
+    low[t + 1 :] = 0.0
+    high[: t + 1] = 0.0
+    (median_low, mad_low), (median_high, mad_high) = _median_mad(low), _median_mad(high)
+    gap = median_high - median_low
+    # Integer levels: a MAD of 0 means "under one level", not "exact".
+    return t, gap / max(0.5 * (mad_low + mad_high), 0.5), gap / max(median_high, 1.0)
+
+
+def _median_mad(counts: np.ndarray) -> tuple[float, float]:
+    """Median and median absolute deviation of a 256-bin histogram."""
+    levels = np.arange(256.0)
+    cum = np.cumsum(counts)
+    median = levels[np.searchsorted(cum, 0.5 * cum[-1])]
+    deviation = np.abs(levels - median)
+    order = np.argsort(deviation, kind="stable")
+    cum_dev = np.cumsum(counts[order])
+    return float(median), float(deviation[order][np.searchsorted(cum_dev, 0.5 * cum_dev[-1])])
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """Cross product of homogeneous 3-vectors (line through two points, or meet of two lines); np.cross is 10x slower."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _pair(p: np.ndarray) -> tuple[float, float]:
+    return float(p[0]), float(p[1])
