@@ -167,6 +167,9 @@ class Detection:
         so part of it may be cut off: centroid_px is then the centre of the
         visible part (biased towards the image inside) whatever the centroid
         mode, and corners_px are not the deck's corners.
+    visible_px: for a clipped detection, the outline of the visible part as a
+        polygon (vertices on the border are cut points, the others are deck
+        corners), from which the caller can rebuild the centre; empty otherwise.
     """
 
     centroid_px: tuple[float, float]
@@ -175,6 +178,7 @@ class Detection:
     confidence: float
     clipped: bool
     method: str
+    visible_px: tuple[tuple[float, float], ...] = ()
 
 
 class PlatformDetector:
@@ -314,6 +318,7 @@ class PlatformDetector:
         m = cv2.moments(mask, binaryImage=True)
         centroid = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
         box = _order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
+        visible = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
         # Only "not larger than expected" can be checked: a visible part is smaller than the deck.
         too_large = expected_area_px is not None and area > expected_area_px
         agreement = _area_agreement(area, expected_area_px, c) if too_large else 1.0
@@ -324,6 +329,7 @@ class PlatformDetector:
             confidence=min(solidity, 1.0) * agreement * c.clipped_confidence_scale,
             clipped=True,
             method=c.method,
+            visible_px=tuple(_pair(p) for p in visible.reshape(-1, 2).astype(float) + offset),
         )
 
 

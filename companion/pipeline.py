@@ -93,7 +93,7 @@ class Pipeline:
 
         measurement = None
         if detection is not None and height is not None:
-            measurement = measure(c.measurement, self.geometry, obs.t, detection.centroid_px, detection.clipped,
+            measurement = measure(c.measurement, self.geometry, obs.t, detection, c.platform_size_m,
                                   height.height_m, tel.roll, tel.pitch, tel.yaw, tel.p_local)
         reacquired = self.state == State.RELOCALIZING and detection is not None
         if measurement is not None:

@@ -18,7 +18,8 @@ height:
 measurement:
   compensate_tilt: true         # (differs) rotate the ray by roll and pitch instead of discarding (section 3.2)
   max_tilt_deg: 30.0
-  use_clipped: false            # (differs) a platform cut by the image border gives no position
+  use_clipped: false            # (differs) no position from the visible part's centroid of a clipped platform ...
+  rebuild_clipped: true         # (differs) ... but its centre rebuilt from the corners still in view
 prediction:                     # section 3.3.2
   enabled: true
   time_step_s: 0.1

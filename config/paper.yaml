@@ -19,6 +19,7 @@ measurement:
   compensate_tilt: false        # section 3.2: frames tilted beyond a threshold are discarded instead
   max_tilt_deg: 10.0            # (ours) the paper names no threshold
   use_clipped: true             # the paper has no notion of a clipped platform
+  rebuild_clipped: false
 prediction:                     # section 3.3.2
   enabled: true
   time_step_s: 0.1
