@@ -16,6 +16,9 @@ import time
 import cv2
 import numpy as np
 
+from companion.config import load_config
+from companion.mission import State
+from companion.pipeline import Observation, Pipeline, Telemetry
 from sitl_mock.autopilot import Arm, Autopilot, Frame, Mode, PositionTarget, SetMode, Takeoff
 from sitl_mock.bench_camera import bench_render
 from sitl_mock.camera import DownwardCamera
@@ -68,6 +71,28 @@ def bench_realtime_ratio(seconds: float = 30.0) -> dict:
     return {"sim_s": seconds, "wall_s": wall, "x_realtime": seconds / wall}
 
 
+def bench_pipeline_step(config_name: str = "default", n_frames: int = 300) -> dict:
+    """One companion pipeline step (detection, geometry, prediction, control, mission) on rendered frames."""
+    scenario = Scenario()
+    ap = _flying(scenario)
+    cam = DownwardCamera(scenario.camera, scenario.world.platform, seed=0)
+    pipeline = Pipeline(load_config(config_name), state=State.TRACKING)
+    costs = []
+    for i in range(n_frames):
+        for _ in range(2):
+            ap.step(PHYSICS_DT)
+        s, sensors = ap.world.truth, ap.world.sensors
+        frame = cam.render(s.p_world, s.roll, s.pitch, s.yaw, ap.world.deck_pose())
+        a, ekf = sensors.attitude, sensors.ekf
+        tel = Telemetry(a.roll, a.pitch, a.yaw, ekf.p_local, ekf.v_local, sensors.range.distance_m, 0.05,
+                        float(ap.home_local[2] - ekf.p_local[2]), True, 4, 2)
+        t0 = time.perf_counter()
+        pipeline.step(Observation(ap.world.t, tel, frame=frame))
+        costs.append(time.perf_counter() - t0)
+    ms = np.array(costs) * 1e3
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per figure (default 30)")
@@ -79,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"world + autopilot step: {step['step_us']:.1f} us/step (physics dt {PHYSICS_DT * 1e3:.2f} ms)")
     render = bench_render()
     print(f"render 640x480: median {render['median_ms']:.2f} ms, p99 {render['p99_ms']:.2f} ms per frame")
+    for name in ("default", "paper"):
+        step = bench_pipeline_step(name)
+        print(f"companion pipeline step ({name}, 640x480 frame): median {step['median_ms']:.2f} ms, "
+              f"p99 {step['p99_ms']:.2f} ms")
     ratio = bench_realtime_ratio(args.seconds)
     print(f"world + autopilot + renderer at 60 Hz: {ratio['x_realtime']:.1f}x real time "
           f"({ratio['sim_s']:.0f} s simulated in {ratio['wall_s']:.2f} s)")
