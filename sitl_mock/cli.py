@@ -122,7 +122,106 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--speedup", type=_non_negative, default=4.0, metavar="N",
                       help="simulated seconds per wall second; 0 = as fast as possible (default 4)")
     demo.set_defaults(func=cmd_demo)
+    add_campaign_parser(commands)
     return parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text) if text.isdigit() else 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def add_campaign_parser(commands) -> None:
+    from sitl_mock.campaign import SCENARIOS
+
+    campaign = commands.add_parser("campaign", help="fly one of the paper's simulated experiments in lockstep")
+    campaign.add_argument("--scenario", choices=SCENARIOS, required=True,
+                          help="lifelong: section 4.2.3 (Table 2); same-start: sections 4.2.1-4.2.2 (Figure 10)")
+    campaign.add_argument("--vx", type=float, metavar="M/S",
+                          help="UGV forward speed (default: the paper's, 0.5)")
+    campaign.add_argument("--wz", type=float, metavar="RAD/S",
+                          help="UGV yaw rate of the circular path (default: the paper's, 0.05)")
+    campaign.add_argument("--cycles", type=_positive_int, default=50, metavar="N",
+                          help="lifelong: takeoff-tracking-landing attempts (default 50)")
+    campaign.add_argument("--runs", type=_positive_int, default=5, metavar="N",
+                          help="same-start: flights per box, seeds SEED..SEED+N-1 (default 5)")
+    campaign.add_argument("--controller", default="default", metavar="NAME_OR_YAML",
+                          help="companion configuration: paper, default (config/NAME.yaml) or a YAML file")
+    campaign.add_argument("--seed", type=int, default=1, help="random seed of the (first) flight (default 1)")
+    campaign.add_argument("--sim", metavar="NAME_OR_YAML",
+                          help="simulator scenario to start from (config/scenarios/NAME.yaml or a YAML file; "
+                               "default: built-in defaults); the campaign sets the UGV's path")
+    predict = campaign.add_mutually_exclusive_group()
+    predict.add_argument("--no-prediction", dest="prediction", action="store_false", default=None,
+                         help="fly without the Kalman prediction (section 3.3.2)")
+    predict.add_argument("--prediction", dest="prediction", action="store_true",
+                         help="fly with it (same-start: only this variant)")
+    campaign.add_argument("--json", metavar="PATH", help="write the results here (default: stdout)")
+    campaign.add_argument("--plot", action="store_true",
+                          help="PNG plots like the paper's Figures 6-13, next to --json (needs matplotlib)")
+    campaign.add_argument("--log-dir", metavar="DIR", help="one CSV log per flight in DIR")
+    campaign.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+                          help="independent flights in N processes (default 1)")
+    campaign.set_defaults(func=cmd_campaign)
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from sitl_mock import campaign
+
+    if args.plot and campaign.matplotlib_pyplot() is None:
+        print(f"{PROG}: error: --plot needs matplotlib: pip install matplotlib", file=sys.stderr)
+        return 1
+    log_dir = Path(args.log_dir) if args.log_dir else None
+    try:
+        settings = campaign.CampaignSettings(
+            scenario=args.scenario, controller=args.controller, vx=args.vx, wz=args.wz, cycles=args.cycles,
+            runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim)
+        base = load_scenario(args.sim)
+        jobs = campaign.campaign_jobs(settings, base, log_dir, keep_trace=args.plot)
+        if log_dir:
+            log_dir.mkdir(parents=True, exist_ok=True)
+    except ValueError as exc:                        # ConfigError and ScenarioError are ValueErrors
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{PROG}: error: {args.log_dir}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    try:
+        results = campaign.run_jobs(jobs, args.jobs)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    summary = campaign.summarize(settings, base, jobs, results)
+    text = json.dumps(_json_safe(summary), indent=2)
+    try:
+        if args.json:
+            Path(args.json).write_text(text + "\n")
+        else:
+            print(text)
+        if args.plot:
+            prefix = Path(args.json).with_suffix("") if args.json else Path("campaign")
+            for path in campaign.plot_campaign(settings, jobs, results, summary, prefix):
+                print(f"{PROG}: wrote {path}", file=sys.stderr)
+    except OSError as exc:
+        print(f"{PROG}: error: {exc.filename or args.json}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _json_safe(value):
+    """NaN (no data, e.g. no landing) as null: JSON has no NaN."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -11,15 +11,11 @@ import logging
 import signal
 import threading
 import time
-from collections import deque
-
-import numpy as np
 
 from sitl_mock.autopilot import Autopilot
-from sitl_mock.camera import CameraConfig, DownwardCamera
+from sitl_mock.camera_feed import CameraFeed
 from sitl_mock.frame_stream import FrameServer
 from sitl_mock.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
-from sitl_mock.platform import PlatformConfig
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import World
 
@@ -31,30 +27,16 @@ MAX_LAG_S = 0.25          # wall seconds behind schedule before the loop gives u
 _TIME_EPS_S = 1e-9
 
 
-class CameraFeed:
-    """Renders the truth pose at the camera rate and publishes each frame latency_s of sim time later."""
+class FramePublisher:
+    """The camera feed's released frames, served on the TCP frame stream."""
 
-    def __init__(self, config: CameraConfig, platform: PlatformConfig, seed: int, host: str, port: int):
-        self.camera = DownwardCamera(config, platform, seed)
+    def __init__(self, feed: CameraFeed, host: str, port: int):
+        self.feed = feed
         self.server = FrameServer(host, port)
-        self.period_s = 1.0 / config.rate_hz
-        self.latency_s = config.latency_s
-        self.next_capture_s = 0.0
-        self.seq = 0                                   # counts captures
-        self._fifo: deque[tuple[int, float, np.ndarray]] = deque()
 
     def step(self, world: World) -> None:
-        t = world.t
-        if t + _TIME_EPS_S >= self.next_capture_s:
-            s = world.truth
-            frame = self.camera.render(s.p_world, s.roll, s.pitch, s.yaw, world.deck_pose())
-            self._fifo.append((self.seq, t, frame))
-            self.seq += 1
-            self.next_capture_s += self.period_s
-            if self.next_capture_s <= t:               # never a burst of captures after a stall
-                self.next_capture_s = t + self.period_s
-        while self._fifo and self._fifo[0][1] + self.latency_s <= t + _TIME_EPS_S:
-            self.server.publish(*self._fifo.popleft())
+        for f in self.feed.step(world):
+            self.server.publish(f.seq, f.t_capture_s, f.frame)
         self.server.poll()
 
     def close(self) -> None:
@@ -84,8 +66,8 @@ class Runner:
         self.autopilot = Autopilot(self.world, scenario.autopilot)
         self.server = MavlinkServer(self.autopilot, endpoints, origin)
         try:
-            self.camera = None if frame_port is None else CameraFeed(
-                scenario.camera, scenario.world.platform, scenario.world.seed, frame_host, frame_port)
+            self.camera = None if frame_port is None else FramePublisher(
+                CameraFeed(scenario.camera, scenario.world.platform, scenario.world.seed), frame_host, frame_port)
         except OSError:
             self.server.close()
             raise

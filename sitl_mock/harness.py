@@ -1,0 +1,500 @@
+"""The lockstep closed loop: world + autopilot model + companion core in one process, no sockets.
+
+Physics runs at 1/120 s through `Autopilot.step`. Every camera frame is
+rendered from the ground truth at its capture time and handed to the
+companion's `Pipeline` when it is delivered, `latency_s` later (the same
+`CameraFeed` as the real-time runner). The companion never sees the truth: it
+gets what a companion gets on the wire (`TelemetryLink`): attitude at 50 Hz
+and local position/velocity at 30 Hz from the autopilot's sensor readings,
+stamped when sent, each frame paired with the samples nearest its capture
+time; the rangefinder at its own rate with its sample time (readings out
+of range are dropped, except below the minimum: resting on the deck reads
+about 0, and "closer than the minimum" is what the companion must know to
+tell a touchdown); armed, mode and landed state as the autopilot has them. What the companion asks for
+(requests and velocity setpoints) reaches the autopilot `link_latency_s`
+later, as over a serial or UDP link. The operator's signals come from a
+`CycleMission`.
+
+Everything the harness reports is ground truth: the errors, the touchdowns,
+and whether a landing succeeded (see `AttemptJudge`).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from companion.config import CompanionConfig
+from companion.cycle_mission import CycleConfig, CycleMission
+from companion.mission import AutopilotRequest, State
+from companion.pipeline import Command, Observation, Pipeline, Telemetry
+from sitl_mock.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
+                                 Mode, PositionTarget, Request, SetMode, Takeoff)
+from sitl_mock.camera_feed import CameraFeed, CapturedFrame
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import World
+
+PHYSICS_DT_S = 1.0 / 120.0
+ATTITUDE_RATE_HZ = 50.0
+POSITION_RATE_HZ = 30.0
+LINK_LATENCY_S = 0.02
+SETTLE_S = 2.0               # after the last attempt, so its touchdown and disarm resolve
+HISTORY_S = 1.0              # telemetry kept for pairing; far more than the camera latency
+VELOCITY_AND_YAW_RATE = IGNORE_POS | IGNORE_ACC | IGNORE_YAW
+_TIME_EPS_S = 1e-9
+
+LOG_COLUMNS = ("t", "state", "error_x", "error_y", "error_z", "target_error_x", "target_error_y", "detected",
+               "uav_n", "uav_e", "uav_d", "ugv_n", "ugv_e", "platform_est_n", "platform_est_e",
+               "cmd_v_fwd", "cmd_v_right", "cmd_v_down")
+
+
+# -- ground truth ----------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class TruthSample:
+    """The ground truth at a frame's capture time; errors are platform minus UAV."""
+
+    t: float
+    error_x: float           # forward, in the UAV's heading frame (yaw only), m
+    error_y: float           # right
+    error_z: float           # down: the UAV's height above the deck top
+    airborne: bool           # world.contact is None
+    p_world_uav: tuple[float, float, float]
+    ugv_ne: tuple[float, float]
+
+
+def truth_sample(world: World) -> TruthSample:
+    s, d = world.truth, world.deck_pose()
+    dn, de = d.north - s.p_world[0], d.east - s.p_world[1]
+    c, sn = math.cos(s.yaw), math.sin(s.yaw)
+    return TruthSample(world.t, c * dn + sn * de, -sn * dn + c * de, -d.height_m - float(s.p_world[2]),
+                       world.contact is None, (float(s.p_world[0]), float(s.p_world[1]), float(s.p_world[2])),
+                       (d.north, d.east))
+
+
+@dataclass
+class ErrorStats:
+    """Absolute horizontal errors of the airborne samples."""
+
+    n: int = 0
+    sum_abs_x: float = 0.0
+    sum_abs_y: float = 0.0
+    max_abs_x: float = 0.0
+    max_abs_y: float = 0.0
+
+    def add(self, x: float, y: float) -> None:
+        self.n += 1
+        x, y = abs(float(x)), abs(float(y))
+        self.sum_abs_x += x
+        self.sum_abs_y += y
+        self.max_abs_x = max(self.max_abs_x, x)
+        self.max_abs_y = max(self.max_abs_y, y)
+
+    @property
+    def mae_x(self) -> float:
+        return self.sum_abs_x / self.n if self.n else math.nan
+
+    @property
+    def mae_y(self) -> float:
+        return self.sum_abs_y / self.n if self.n else math.nan
+
+
+# -- what the companion receives -----------------------------------------------------------
+class _Stream:
+    """One periodic telemetry message: the autopilot's latest reading, sent every 1/rate s, stamped when sent."""
+
+    def __init__(self, rate_hz: float, read: Callable[[], object]):
+        self.period_s = 1.0 / rate_hz
+        self.read = read
+        self.next_s = 0.0
+        self.history: deque[tuple[float, object]] = deque(maxlen=max(2, int(HISTORY_S * rate_hz)))
+
+    def poll(self, t: float) -> None:
+        if t + _TIME_EPS_S >= self.next_s:
+            self.next_s += self.period_s
+            if self.next_s <= t:
+                self.next_s = t + self.period_s
+            reading = self.read()
+            if reading is not None:
+                self.history.append((t, reading))
+
+    def nearest(self, t: float):
+        """The sample sent nearest to t (only samples already received exist)."""
+        return min(self.history, key=lambda sample: abs(sample[0] - t))[1] if self.history else None
+
+
+class TelemetryLink:
+    """The companion's view of the autopilot, as MAVLink telemetry would give it."""
+
+    def __init__(self, autopilot: Autopilot, attitude_rate_hz: float = ATTITUDE_RATE_HZ,
+                 position_rate_hz: float = POSITION_RATE_HZ):
+        sensors = autopilot.world.sensors
+        self.autopilot = autopilot
+        self.attitude = _Stream(attitude_rate_hz, lambda: sensors.attitude)
+        self.position = _Stream(position_rate_hz, lambda: sensors.ekf)
+        self._sensors = sensors
+        self._range_min_m = autopilot.world.config.sensors.rangefinder_min_m
+        self._range = None                   # latest usable reading
+        # Until the first arming sets home, the EKF origin stands in: the vehicle boots on the deck.
+        self._boot_z = sensors.ekf.p_local[2]
+
+    def poll(self, t: float) -> None:
+        self.attitude.poll(t)
+        self.position.poll(t)
+        r = self._sensors.range
+        # A reading below the minimum is still news: the surface is closer than the minimum.
+        # Resting on the deck the beam reads about 0, under the minimum most of the time.
+        usable = r is not None and (r.in_range or r.distance_m <= self._range_min_m)
+        if usable and (self._range is None or r.t > self._range.t):
+            self._range = r
+
+    def telemetry(self, t_capture: float) -> Telemetry:
+        ap = self.autopilot
+        att, ekf = self.attitude.nearest(t_capture), self.position.nearest(t_capture)
+        home_z = ap.home_local[2] if ap.home_local is not None else self._boot_z   # home stays after a disarm
+        return Telemetry(
+            roll=att.roll, pitch=att.pitch, yaw=att.yaw,
+            p_local=ekf.p_local, v_local=ekf.v_local,
+            range_m=self._range.distance_m if self._range else None,
+            # Negative when the reading came after the exposure but before the frame arrived.
+            range_age_s=t_capture - self._range.t if self._range else math.inf,
+            alt_above_home_m=float(home_z - ekf.p_local[2]),
+            armed=ap.armed, mode=int(ap.mode), landed_state=int(ap.landed_state),
+        )
+
+
+class CommandLink:
+    """What the companion sends, delivered to the autopilot latency_s later, in order."""
+
+    def __init__(self, autopilot: Autopilot, latency_s: float):
+        self.autopilot = autopilot
+        self.latency_s = latency_s
+        self.rejected: list[tuple[float, Request]] = []
+        self._queue: deque[tuple[float, Request | PositionTarget]] = deque()
+
+    def send(self, t: float, command: Command) -> None:
+        for request in command.requests:
+            self._queue.append((t + self.latency_s, to_autopilot_request(request)))
+        if command.v_level is not None:
+            target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(command.v_level),
+                                    yaw_rate=command.yaw_rate)
+            self._queue.append((t + self.latency_s, target))
+
+    def deliver(self, t: float) -> None:
+        while self._queue and self._queue[0][0] <= t + _TIME_EPS_S:
+            _, message = self._queue.popleft()
+            if isinstance(message, PositionTarget):
+                self.autopilot.set_position_target(message)
+            elif self.autopilot.command(message) != MavResult.ACCEPTED:
+                self.rejected.append((t, message))
+
+
+def to_autopilot_request(request: AutopilotRequest) -> Request:
+    if request.kind == "set_mode":
+        return SetMode(Mode[request.value])
+    if request.kind == "arm":
+        return Arm()
+    if request.kind == "disarm":
+        return Disarm()
+    if request.kind == "takeoff":
+        return Takeoff(float(request.value))
+    raise ValueError(f"unknown autopilot request {request.kind!r}")
+
+
+# -- attempts, judged by the truth ---------------------------------------------------------
+@dataclass(frozen=True)
+class AttemptResult:
+    index: int                          # 1-based
+    start_t: float                      # the land signal
+    end_t: float | None
+    outcome: str | None                 # the companion's: touchdown, relocalized, aborted (None: unfinished)
+    success: bool                       # by the truth: see AttemptJudge
+    surface: str | None                 # where it touched down: deck, ground (None: it did not)
+    touchdown_error_m: float | None     # drone centre to deck centre at the touchdown on the deck
+    crashed: bool = False
+
+
+class AttemptJudge:
+    """Turns the companion's attempts into ground-truth results.
+
+    An attempt succeeded when the companion ended it in a touchdown, the last
+    touchdown the world recorded during it was on the deck and not a crash,
+    and the drone was still on the deck (world.contact == "deck") when it was
+    disarmed. A touchdown attempt is judged at the first disarm after the land
+    signal, else when the next takeoff starts or the run ends.
+    """
+
+    def __init__(self, world: World, mission: CycleMission):
+        self.world = world
+        self.mission = mission
+        self.results: list[AttemptResult] = []
+        self._disarms: list[tuple[float, str | None]] = []      # (t, world.contact)
+
+    def disarmed(self, t: float) -> None:
+        self._disarms.append((t, self.world.contact))
+
+    def poll(self, state: State | None, final: bool = False) -> list[AttemptResult]:
+        """Judge what can be judged now; returns the newly judged attempts."""
+        new = []
+        for attempt in self.mission.attempts[len(self.results):]:
+            if attempt.outcome is None and not final:
+                break
+            disarm = next(((t, c) for t, c in self._disarms if t >= attempt.start_t), None)
+            if attempt.outcome == "touchdown" and disarm is None and state != State.TAKING_OFF and not final:
+                break
+            new.append(self._judge(len(self.results) + len(new) + 1, attempt, disarm))
+        self.results.extend(new)
+        return new
+
+    def _judge(self, index: int, attempt, disarm) -> AttemptResult:
+        end = attempt.end_t if attempt.end_t is not None else self.world.t
+        touchdown = next((td for td in reversed(self.world.touchdowns) if attempt.start_t <= td.t <= end), None)
+        error = float(math.hypot(*touchdown.offset_deck_m)) if touchdown is not None and touchdown.on_deck else None
+        success = (attempt.outcome == "touchdown" and touchdown is not None and touchdown.on_deck
+                   and not touchdown.crashed and disarm is not None and disarm[1] == "deck")
+        return AttemptResult(index, attempt.start_t, attempt.end_t, attempt.outcome, success,
+                             touchdown.surface if touchdown else None, error,
+                             touchdown.crashed if touchdown else False)
+
+
+# -- the result ---------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class LogRow:
+    t: float
+    state: str
+    error_x: float
+    error_y: float
+    error_z: float
+    target_error_x: float | None
+    target_error_y: float | None
+    detected: bool
+    uav_n: float
+    uav_e: float
+    uav_d: float
+    ugv_n: float
+    ugv_e: float
+    platform_est_n: float | None
+    platform_est_e: float | None
+    cmd_v_fwd: float | None
+    cmd_v_right: float | None
+    cmd_v_down: float | None
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """One flight's figures, all from the ground truth.
+
+    The horizontal errors (platform centre minus UAV centre in the UAV's
+    heading frame) are sampled at every frame while the UAV is airborne
+    (world.contact is None): the rests on the deck between attempts, where
+    the error is the fixed offset of the touchdown and the drone does not
+    fly, are left out, since counting them would flatter the MAE.
+    """
+
+    attempts: tuple[AttemptResult, ...]
+    total_test_time_s: float            # from the start to the end of the last attempt
+    sim_time_s: float
+    wall_time_s: float
+    relocalizations: int                # entries into RELOCALIZING, for whatever reason
+    errors: ErrorStats
+    ground_touchdowns: int
+    crashes: int
+    rejected_requests: int
+    frames: int
+    trace: tuple[LogRow, ...] = ()
+
+    @property
+    def successful_landings(self) -> int:
+        return sum(a.success for a in self.attempts)
+
+    @property
+    def first_try_success_rate(self) -> float:
+        """Successful landings over attempts (land signals)."""
+        return self.successful_landings / len(self.attempts) if self.attempts else math.nan
+
+    @property
+    def touchdown_errors_m(self) -> list[float]:
+        return [a.touchdown_error_m for a in self.attempts if a.success]
+
+    def table2(self) -> dict:
+        """The paper's Table 2 fields and ours, with the JSON keys of the campaign output."""
+        td = self.touchdown_errors_m
+        return {
+            "total_test_time_s": self.total_test_time_s,
+            "attempts": len(self.attempts),
+            "successful_landings": self.successful_landings,
+            "relocalizations": self.relocalizations,
+            "max_abs_error_x_m": float(self.errors.max_abs_x),
+            "mae_x_m": float(self.errors.mae_x),
+            "max_abs_error_y_m": float(self.errors.max_abs_y),
+            "mae_y_m": float(self.errors.mae_y),
+            "first_try_success_rate": self.first_try_success_rate,
+            "touchdown_error_mean_m": sum(td) / len(td) if td else math.nan,
+            "touchdown_error_max_m": max(td) if td else math.nan,
+            "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+# -- the loop ------------------------------------------------------------------------------
+class LockstepFlight:
+    """One flight, stepped by `step()` (one physics step); `run_flight` runs it to the end.
+
+    Tests may step it themselves and interfere between steps (hide frames, say).
+    """
+
+    def __init__(self, scenario: Scenario, companion_config: CompanionConfig, cycles: CycleConfig, seed: int,
+                 max_sim_s: float, log_path: Path | str | None = None,
+                 progress: Callable[[AttemptResult], None] | None = None, keep_trace: bool = False,
+                 physics_dt_s: float = PHYSICS_DT_S, link_latency_s: float = LINK_LATENCY_S,
+                 settle_s: float = SETTLE_S):
+        world_config = dataclasses.replace(scenario.world, seed=seed)
+        self.world = World(world_config)
+        self.autopilot = Autopilot(self.world, scenario.autopilot)
+        self.feed = CameraFeed(scenario.camera, world_config.platform, seed)
+        self.pipeline = Pipeline(companion_config)
+        self.mission = CycleMission(cycles)
+        self.telemetry = TelemetryLink(self.autopilot)
+        self.link = CommandLink(self.autopilot, link_latency_s)
+        self.judge = AttemptJudge(self.world, self.mission)
+        self.errors = ErrorStats()
+        self.max_sim_s = max_sim_s
+        self.physics_dt_s = physics_dt_s
+        self.settle_s = settle_s
+        self.progress = progress
+        self.state = self.pipeline.state
+        self.relocalizations = 0
+        self.frames = 0
+        self.done_t: float | None = None
+        self.last_command: Command | None = None
+        self._trace: list[LogRow] | None = [] if keep_trace else None
+        self._truth_at_capture: dict[int, TruthSample] = {}
+        self._log_file = open(log_path, "w", newline="") if log_path is not None else None
+        self._log = csv.writer(self._log_file) if self._log_file else None
+        if self._log:
+            self._log.writerow(LOG_COLUMNS)
+        self._wall0 = time.perf_counter()
+
+    @property
+    def finished(self) -> bool:
+        w = self.world
+        if w.t + _TIME_EPS_S >= self.max_sim_s:
+            return True
+        return self.done_t is not None and w.t + _TIME_EPS_S >= self.done_t + self.settle_s
+
+    def step(self) -> None:
+        """One physics step, then every frame delivered by now through the companion."""
+        w, ap = self.world, self.autopilot
+        was_armed = ap.armed
+        self.link.deliver(w.t)
+        ap.step(self.physics_dt_s)
+        if was_armed and not ap.armed:
+            self.judge.disarmed(w.t)
+        self.telemetry.poll(w.t)
+        seq = self.feed.seq
+        released = self.feed.step(w)
+        if self.feed.seq != seq:
+            self._truth_at_capture[seq] = truth_sample(w)
+        for frame in released:
+            self._companion_step(frame)
+        self._report(self.judge.poll(self.state))
+
+    def _companion_step(self, frame: CapturedFrame) -> None:
+        t = frame.t_capture_s
+        obs = Observation(t, self.telemetry.telemetry(t), frame=frame.frame, signals=self.mission.signals(t))
+        cmd = self.pipeline.step(obs)
+        if cmd.state == State.RELOCALIZING and self.state != State.RELOCALIZING:
+            self.relocalizations += 1
+        self.state = cmd.state
+        self.mission.observe(t, cmd.state)
+        if self.mission.done and self.done_t is None:
+            self.done_t = self.world.t
+        self.link.send(self.world.t, cmd)
+        self.last_command = cmd
+        self.frames += 1
+        truth = self._truth_at_capture.pop(frame.seq)
+        if truth.airborne:
+            self.errors.add(truth.error_x, truth.error_y)
+        if self._log or self._trace is not None:
+            row = _log_row(truth, cmd)
+            if self._log:
+                self._log.writerow(_csv_values(row))
+            if self._trace is not None:
+                self._trace.append(row)
+
+    def _report(self, judged: list[AttemptResult]) -> None:
+        if self.progress:
+            for attempt in judged:
+                self.progress(attempt)
+
+    def run(self) -> FlightResult:
+        try:
+            while not self.finished:
+                self.step()
+        finally:
+            self.close()
+        return self.result()
+
+    def close(self) -> None:
+        if self._log_file:
+            self._log_file.close()
+            self._log_file, self._log = None, None
+
+    def result(self) -> FlightResult:
+        self._report(self.judge.poll(self.state, final=True))
+        tds = self.world.touchdowns
+        last_end = max((a.end_t for a in self.mission.attempts if a.end_t is not None), default=self.world.t)
+        return FlightResult(
+            attempts=tuple(self.judge.results),
+            total_test_time_s=last_end if self.mission.done else self.world.t,
+            sim_time_s=self.world.t,
+            wall_time_s=time.perf_counter() - self._wall0,
+            relocalizations=self.relocalizations,
+            errors=dataclasses.replace(self.errors),
+            ground_touchdowns=sum(td.surface == "ground" for td in tds),
+            crashes=sum(td.crashed for td in tds),
+            rejected_requests=len(self.link.rejected),
+            frames=self.frames,
+            trace=tuple(self._trace or ()),
+        )
+
+
+def run_flight(scenario: Scenario, companion_config: CompanionConfig, cycles: CycleConfig, seed: int,
+               max_sim_s: float, log_path: Path | str | None = None,
+               progress: Callable[[AttemptResult], None] | None = None, **options) -> FlightResult:
+    """Fly `cycles` in lockstep until the mission is done (plus SETTLE_S) or max_sim_s.
+
+    options: keep_trace (the log rows in the result, for plots), physics_dt_s,
+    link_latency_s, settle_s.
+    """
+    return LockstepFlight(scenario, companion_config, cycles, seed, max_sim_s, log_path, progress, **options).run()
+
+
+def _log_row(truth: TruthSample, cmd: Command) -> LogRow:
+    e, est, v = cmd.error_level, cmd.estimate, cmd.v_level
+    return LogRow(
+        truth.t, cmd.state.value, truth.error_x, truth.error_y, truth.error_z,
+        e[0] if e else None, e[1] if e else None, cmd.detection is not None,
+        *truth.p_world_uav, *truth.ugv_ne,
+        est.p_world[0] if est else None, est.p_world[1] if est else None,
+        *(v if v is not None else (None, None, None)),
+    )
+
+
+def _csv_values(row: LogRow) -> list:
+    out = []
+    for name in LOG_COLUMNS:
+        value = getattr(row, name)
+        if value is None:
+            out.append("")
+        elif isinstance(value, bool):
+            out.append(int(value))
+        elif isinstance(value, float):
+            out.append(f"{value:.4f}")
+        else:
+            out.append(value)
+    return out
