@@ -158,7 +158,8 @@ class Mission:
             else:
                 return self._out(-self.control.climb_mps, m.last_seen_t is not None, requests, events)
 
-        if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck_range:
+        on_deck = on_deck_range or x.landed_state == LANDED_ON_GROUND    # the camera cannot see the deck it sits on
+        if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck:
             self._go(State.RELOCALIZING, events, f"platform not seen for {c.loss_timeout_s:g} s")
         if (self.state == State.LANDING and x.range_m is not None and x.range_m < c.landing_error_below_m
                 and x.measured_error_m is not None and x.measured_error_m > c.landing_error_max_m):

@@ -144,3 +144,9 @@ def test_landed_keeps_asking_to_disarm_while_armed_on_the_ground():
     out = m.step(inputs(0.0, landed_state=LANDED_ON_GROUND, seen=False, range_m=0.01))
     assert [r.kind for r in out.requests] == ["disarm"]
     assert out.vz_mps is None
+
+
+def test_no_relocalization_while_the_autopilot_reports_landed():
+    m = mission(State.LANDING)
+    out = m.step(inputs(3.0, seen=False, range_m=None, height_m=0.0, landed_state=LANDED_ON_GROUND))
+    assert out.state in (State.LANDING, State.LANDED)
