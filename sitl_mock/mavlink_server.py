@@ -501,11 +501,19 @@ class MavlinkServer:
             c.not_for_us += 1
             self._forward(client, msg)
             return
+        if self._broadcast(msg):
+            # ArduPilot routes broadcasts on to its other links (a companion's
+            # STATUSTEXT reaches the ground station) and handles them itself too.
+            self._forward(client, msg)
         handler = self._handlers.get(msg.get_type())
         if handler is None:
             c.unhandled += 1
             return
         handler(client, msg)
+
+    @staticmethod
+    def _broadcast(msg: mavlink.MAVLink_message) -> bool:
+        return getattr(msg, "target_system", 0) == 0 and getattr(msg, "target_component", 0) == 0
 
     @staticmethod
     def _for_us(msg: mavlink.MAVLink_message) -> bool:

@@ -246,6 +246,16 @@ def test_commands_for_another_component_or_system_are_forwarded_not_answered(moc
         companion.close()
 
 
+def test_broadcasts_from_one_client_reach_the_others(mock, gcs):
+    companion = connect(mock, index=1)
+    try:
+        companion.mav.statustext_send(mav.MAV_SEVERITY_INFO, b"companion: TRACKING")
+        msg = recv(gcs, "STATUSTEXT")
+        assert msg.text == "companion: TRACKING" and msg.get_srcSystem() == companion.mav.srcSystem
+    finally:
+        companion.close()
+
+
 def test_garbage_on_the_link_is_counted_and_does_not_stop_the_mock(mock, gcs):
     good = mav.MAVLink(None, srcSystem=255)
     arm = good.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
