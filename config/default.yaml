@@ -43,7 +43,10 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
   deadband_m: 0.0
 mission:                        # section 3.1
   loss_timeout_s: 0.5
-  landing_error_max_m: 0.25
+  landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,
+                                  # checked against this project's unbiased measurement, aborts landings that end
+                                  # well inside the deck (measured: docs/design-notes.md); 0.35 m keeps 0.15 m to
+                                  # the deck's edge (half side 0.5 m)
   landing_error_below_m: 0.7
 cycles:                         # section 4.2.3
   attempts: 50

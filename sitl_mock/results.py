@@ -112,7 +112,7 @@ def same_start_table(boxes: list[tuple[str, dict]]) -> list[str]:
 def git_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True,
                                check=True)
     except (OSError, subprocess.CalledProcessError):
         return "unknown (not a git checkout)"
