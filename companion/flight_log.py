@@ -50,7 +50,7 @@ import json
 import logging
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
 
@@ -274,13 +274,24 @@ def _telemetry_json(telemetry: Telemetry) -> dict:
 
 
 def _telemetry_from_json(data: dict) -> Telemetry:
+    """ValueError or TypeError for a field of the wrong shape, so that the entry is skipped, not replayed."""
     known = {f.name for f in dataclasses.fields(Telemetry)}
     values = {k: v for k, v in data.items() if k in known}
     for key in ("p_local", "v_local"):
         if values.get(key) is not None:
             values[key] = tuple(float(v) for v in values[key])
+            if len(values[key]) != 3:
+                raise ValueError(f"{key}: {len(values[key])} components, not 3")
     if "range_age_s" in values and values["range_age_s"] is None:
         values["range_age_s"] = math.inf
+    for key in ("roll", "pitch", "yaw", "range_age_s", "range_m", "alt_above_home_m"):
+        if values.get(key) is not None:
+            values[key] = float(values[key])
+    for key in ("mode", "landed_state"):
+        if key in values:
+            values[key] = int(values[key])
+    if "armed" in values:
+        values["armed"] = bool(values["armed"])
     return Telemetry(**values)
 
 
@@ -364,16 +375,21 @@ class Recorder:
         return True
 
 
-def read_recording(folder: str | Path) -> Iterator[tuple[float, Frame, Telemetry]]:
-    """(t, frame, telemetry) in recorded order. RecordingError if folder is not a recording; entries that
-    cannot be read (a line cut short by a crash, a missing image) are skipped and counted in one warning."""
+def read_recording(folder: str | Path,
+                   on_skip: Callable[[int, str], None] | None = None) -> Iterator[tuple[float, Frame, Telemetry]]:
+    """(t, frame, telemetry) in recorded order. RecordingError (at the first item) if folder is not a recording.
+
+    Entries that cannot be read (a line cut short by a crash, a missing image) are skipped: each is passed to
+    on_skip as (line number from 1, reason) if given, else they are counted in one warning at the end."""
     folder = Path(folder)
     index = folder / INDEX_NAME
+    if not folder.is_dir():
+        raise RecordingError(f"{folder} is not a recording: no such folder")
     if not index.is_file():
         raise RecordingError(f"{folder} is not a recording: no {INDEX_NAME} in it")
     skipped = 0
     with open(index, "rb") as lines:
-        for line in lines:
+        for number, line in enumerate(lines, 1):
             try:
                 entry = json.loads(line)
                 if entry.get("truncated"):
@@ -383,9 +399,11 @@ def read_recording(folder: str | Path) -> Iterator[tuple[float, Frame, Telemetry
                     raise ValueError(f"cannot read {entry['image']}")
                 frame = Frame(int(entry["seq"]), float(entry["t"]), image, str(entry["t_source"]))
                 telemetry = _telemetry_from_json(entry["telemetry"])
-            except (ValueError, KeyError, TypeError, AttributeError):
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 skipped += 1
+                if on_skip is not None:
+                    on_skip(number, f"missing {exc}" if isinstance(exc, KeyError) else str(exc))
                 continue
             yield frame.t, frame, telemetry
-    if skipped:
+    if skipped and on_skip is None:
         log.warning("recording %s: %d unreadable entries skipped", folder, skipped)
