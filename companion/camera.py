@@ -36,6 +36,7 @@ import asyncio
 import logging
 import math
 import re
+import socket
 import struct
 import threading
 import time
@@ -355,15 +356,26 @@ class CameraReader:
     # -- the simulator's stream -------------------------------------------------------------------------------
     async def _connect_sim(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         try:
-            streams = await asyncio.wait_for(
-                asyncio.open_connection(self.spec.host, self.spec.port, limit=_STREAM_LIMIT_BYTES),
-                _CONNECT_TIMEOUT_S)
+            streams = await asyncio.wait_for(self._open_sim_stream(), _CONNECT_TIMEOUT_S)
         except TimeoutError:
             raise CameraError(f"cannot connect to camera {self.spec}: no answer in {_CONNECT_TIMEOUT_S} s") from None
         except OSError as exc:
             raise CameraError(f"cannot connect to camera {self.spec}: {exc.strerror or exc}") from None
         self._writer = streams[1]
         return streams
+
+    async def _open_sim_stream(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        # A receive buffer of about one frame, set before connecting so that the window is small from the
+        # start: the kernel's autotuned buffers would hold several frames, which then reach us stale.
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _STREAM_LIMIT_BYTES)
+            sock.setblocking(False)
+            await asyncio.get_running_loop().sock_connect(sock, (self.spec.host, self.spec.port))
+        except BaseException:
+            sock.close()
+            raise
+        return await asyncio.open_connection(sock=sock, limit=_STREAM_LIMIT_BYTES)
 
     async def _run_sim(self, streams: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None) -> None:
         delay = self.config.reconnect_s

@@ -9,8 +9,8 @@
 
 Every error is one line on stderr. Exit status: 0 done, 1 the operation
 failed (no answer, refused, too few boards, unreadable camera), 2 the command
-line or the configuration is wrong, 3 not available in this build, 130
-interrupted. systemd/companion.service does not restart on 2 and 3.
+line or the configuration is wrong, 130 interrupted.
+systemd/companion.service does not restart on 2: restarting cannot fix it.
 Each command imports what it needs when it runs, so `--help` stays instant
 and does not load OpenCV or pymavlink.
 """
@@ -34,7 +34,7 @@ DEFAULT_CONFIG = "default"
 MISSIONS = ("wait", "cycles")
 SIGNAL_NAMES = ("takeoff", "land", "abort")
 
-EXIT_FAILED, EXIT_USAGE, EXIT_UNAVAILABLE, EXIT_INTERRUPTED = 1, 2, 3, 130
+EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 
 def _version() -> str:
@@ -86,26 +86,24 @@ def _board(text: str) -> tuple[int, int]:
 
 
 # -- commands ------------------------------------------------------------------------------------
-def _dispatch_to_app(args: argparse.Namespace, name: str) -> int:
-    try:
-        import companion.app as app
-    except ModuleNotFoundError as exc:
-        if exc.name is None or not exc.name.startswith("companion."):
-            raise
-        _error(args, "not available yet in this build")
-        return EXIT_UNAVAILABLE
-    return getattr(app, name)(args)
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
     if args.cycles is not None and args.mission != "cycles":
         _error(args, "--cycles needs --mission cycles")
         return EXIT_USAGE
-    return _dispatch_to_app(args, "run_service")
+    from companion.app import run_service
+    from companion.link import LinkError
+
+    try:
+        return run_service(args)
+    except LinkError as exc:           # a --connect that cannot be parsed
+        _error(args, exc)
+        return EXIT_USAGE
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    return _dispatch_to_app(args, "replay")
+    from companion.replay import replay
+
+    return replay(args)
 
 
 def _cmd_signal(args: argparse.Namespace) -> int:
@@ -216,11 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     config_help = "configuration: a YAML path, or the name of one in config/ (default: %(default)s)"
 
     run = command("run", "fly: connect to the autopilot and the camera and run the mission", _cmd_run)
-    run.add_argument("--connect", default=DEFAULT_CONNECT, metavar="URL",
+    run.add_argument("--connect", metavar="URL",
                      help="the autopilot: tcp:HOST:PORT, udpin:HOST:PORT, udpout:HOST:PORT or DEVICE[,BAUD] "
-                          "(default: %(default)s, the simulator)")
-    run.add_argument("--camera", default=DEFAULT_CAMERA, metavar="SRC",
-                     help="the downward camera (default: %(default)s, the simulator's frame stream)")
+                          f"(default: the config's service.link.connect, {DEFAULT_CONNECT}, the simulator)")
+    run.add_argument("--camera", metavar="SRC",
+                     help="the downward camera (default: the config's service.camera.source, "
+                          f"{DEFAULT_CAMERA}, the simulator's frame stream)")
     run.add_argument("--config", default=DEFAULT_CONFIG, metavar="FILE", help=config_help)
     run.add_argument("--mission", choices=MISSIONS, default="wait",
                      help="wait: take off, land and abort on operator signals; "

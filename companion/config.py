@@ -18,6 +18,7 @@ from companion.height import HeightConfig
 from companion.measurement import MeasurementConfig
 from companion.mission import MissionConfig
 from companion.prediction import PredictionConfig
+from companion.service_config import ServiceConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 
@@ -35,6 +36,7 @@ class CompanionConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)
     cycles: CycleConfig = field(default_factory=CycleConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)   # the shell's: link, camera, safety, logs
 
 
 def config_from_dict(data: dict, where: str = "config") -> CompanionConfig:
@@ -42,11 +44,39 @@ def config_from_dict(data: dict, where: str = "config") -> CompanionConfig:
 
 
 def load_config(name_or_path: str) -> CompanionConfig:
-    """A configuration by YAML path, or by name of a file in config/ (default, paper)."""
+    """A configuration by YAML path, or by name of a file in config/ (default, paper, sim).
+
+    A file may start from another with `extends: NAME_OR_PATH`: its keys then override the other's,
+    section by section."""
+    path = _find(name_or_path)
+    return config_from_dict(_read_with_bases(path, ()), str(path))
+
+
+def _find(name_or_path: str) -> Path:
     path = Path(name_or_path)
     if not path.exists():
         path = CONFIG_DIR / f"{name_or_path}.yaml"
     if not path.exists():
         known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
         raise ConfigError(f"config {name_or_path!r}: no such file (known: {', '.join(known)})")
-    return config_from_dict(read_yaml(path), str(path))
+    return path
+
+
+def _read_with_bases(path: Path, seen: tuple[Path, ...]) -> dict:
+    if path.resolve() in seen:
+        raise ConfigError(f"{path}: extends itself (through {' -> '.join(str(p) for p in seen)})")
+    data = read_yaml(path)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}.extends: {base!r} is not a config name or path")
+    return _merge(_read_with_bases(_find(base), (*seen, path.resolve())), data)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    merged = dict(base)
+    for key, value in over.items():
+        merged[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) \
+            else value
+    return merged

@@ -18,7 +18,7 @@ from companion.detection import Detection, PlatformDetector
 from companion.geometry import Geometry, world_to_level
 from companion.height import HeightEstimate, height_above_deck
 from companion.measurement import Measurement, horizontal_error, measure
-from companion.mission import AutopilotRequest, Mission, MissionInputs, State
+from companion.mission import LANDED_ON_GROUND, AutopilotRequest, Mission, MissionInputs, State
 from companion.prediction import PlatformEstimate, PlatformPredictor
 from companion.config import CompanionConfig
 
@@ -63,6 +63,23 @@ class Command:
     estimate: PlatformEstimate | None = None
     error_level: tuple[float, float] | None = None        # what the controller acted on (fwd, right)
     height: HeightEstimate | None = None
+
+
+LANDED_UNKNOWN = 0          # MAV_LANDED_STATE_UNDEFINED: no EXTENDED_SYS_STATE yet
+AIRBORNE_ALT_M = 0.5        # armed, landed state unknown, this high above home: in the air
+
+
+def initial_state(telemetry: Telemetry) -> State:
+    """The state a core started at this telemetry begins in (a start, restart or reconnect in flight, or a
+    replay): in the air it must find the platform first, RELOCALIZING, which becomes TRACKING at the first
+    frame that shows it; otherwise LANDED. Never LANDED for a vehicle in the air: in the air is armed and a
+    landed state other than ON_GROUND, or, with the landed state unknown, higher than AIRBORNE_ALT_M."""
+    if not telemetry.armed:
+        return State.LANDED
+    if telemetry.landed_state == LANDED_UNKNOWN:
+        high = telemetry.alt_above_home_m is not None and telemetry.alt_above_home_m > AIRBORNE_ALT_M
+        return State.RELOCALIZING if high else State.LANDED
+    return State.RELOCALIZING if telemetry.landed_state != LANDED_ON_GROUND else State.LANDED
 
 
 class Pipeline:

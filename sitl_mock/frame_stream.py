@@ -112,6 +112,9 @@ class _Client:
     frames_dropped: int = 0
 
 
+SEND_BUFFER_BYTES = 256 * 1024
+
+
 class FrameServer:
     """Non-blocking TCP server that fans frames out to every connected consumer.
 
@@ -215,6 +218,9 @@ class FrameServer:
             sock.setblocking(False)
             # Push the tail of each frame out immediately rather than waiting for ACKs.
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # A small send buffer keeps frames queued here, where a slow consumer's are dropped, rather
+            # than in the kernel, where several VGA frames would wait and reach it stale.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
             client = _Client(sock)
             self._clients[sock] = client
             self._selector.register(sock, selectors.EVENT_READ, client)

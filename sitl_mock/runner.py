@@ -11,6 +11,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.camera_feed import CameraFeed
@@ -48,6 +49,7 @@ class Runner:
 
     speedup: simulated seconds per wall second; 0 runs as fast as possible.
     frame_port: TCP port of the camera frame stream (0 picks a free one), None for no camera.
+    observer: called after every physics step, in the loop's thread (ground-truth metrics).
     A Runner runs once: `run()` (blocking, stops on SIGINT/SIGTERM when in the main
     thread) or `start()` ... `stop()` (a background thread, for tests).
     """
@@ -55,13 +57,15 @@ class Runner:
     def __init__(self, scenario: Scenario, speedup: float = 1.0,
                  endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
                  frame_port: int | None = DEFAULT_FRAME_PORT, physics_dt: float = DEFAULT_PHYSICS_DT_S,
-                 frame_host: str = "127.0.0.1", origin: GeoOrigin = GeoOrigin()):
+                 frame_host: str = "127.0.0.1", origin: GeoOrigin = GeoOrigin(),
+                 observer: Callable[[World, Autopilot], None] | None = None):
         if not speedup >= 0.0:
             raise ValueError(f"speedup must be >= 0 (0 = as fast as possible), got {speedup}")
         if not physics_dt > 0.0:
             raise ValueError(f"physics_dt must be > 0, got {physics_dt}")
         self.speedup = speedup
         self.physics_dt = physics_dt
+        self.observer = observer
         self.world = World(scenario.world)
         self.autopilot = Autopilot(self.world, scenario.autopilot)
         self.server = MavlinkServer(self.autopilot, endpoints, origin)
@@ -141,6 +145,8 @@ class Runner:
             if duration_s is not None and world.t + _TIME_EPS_S >= duration_s:
                 return
             self.autopilot.step(dt)
+            if self.observer is not None:
+                self.observer(world, self.autopilot)
             if self.camera is not None:
                 self.camera.step(world)
             self.server.poll()

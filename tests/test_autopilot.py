@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sitl_mock.autopilot import (
-    FORCE_MAGIC, Arm, Autopilot, Disarm, Frame, Land, LandedState, MavResult, Mode,
+    Arm, Autopilot, Disarm, Frame, Land, LandedState, MavResult, Mode,
     PositionTarget, SetMode, Takeoff,
 )
 from sitl_mock.ugv import UgvConfig

@@ -28,7 +28,6 @@ from sitl_mock.platform import PlatformPose
 from sitl_mock.runner import Runner
 from sitl_mock.scenario import Scenario
 
-APP_EXISTS = (Path(cli.__file__).parent / "app.py").exists()
 SUBCOMMANDS = ("run", "replay", "signal", "detect", "calibrate", "check-config")
 
 
@@ -100,13 +99,11 @@ def test_check_config_of_a_missing_file_is_one_line(capsys, tmp_path):
     assert_one_line_error(err, "nope.yaml", "no such file")
 
 
-# -- run and replay: the lead's app ------------------------------------------------------------
-@pytest.mark.skipif(APP_EXISTS, reason="companion/app.py exists: run is available")
-@pytest.mark.parametrize("argv", [("run",), ("replay", "some-recording")])
-def test_run_and_replay_say_not_available_and_exit_3_without_the_app(capsys, argv):
-    code, out, err = run_cli(capsys, *argv)
-    assert code == 3 and not out
-    assert err == [f"companion {argv[0]}: not available yet in this build"]
+# -- run: the lead's app (replay: tests/test_replay.py) ----------------------------------------
+def test_run_with_a_bad_connection_string_is_one_line_and_exit_2(capsys):
+    code, _, err = run_cli(capsys, "run", "--connect", "tcp:localhost")
+    assert code == 2
+    assert_one_line_error(err, "tcp:localhost", "expected")
 
 
 def test_run_refuses_cycles_without_the_cycles_mission(capsys):

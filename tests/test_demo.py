@@ -1,8 +1,10 @@
-from sitl_mock.demo import main
+"""`make demo` end to end: the mock and `companion run` as two processes over MAVLink, judged by the mock."""
+from sitl_mock.demo import run_demo
 
 
-def test_demo_flight_goes_as_arducopter_would(capsys):
-    assert main(speedup=0) == 0
-    out = capsys.readouterr().out
-    assert "landed and disarmed" in out
-    assert "touched down on the ground" in out      # it flew away from the deck: RTL/LAND hazards are real
+def test_one_cycle_over_the_wire_lands_on_the_moving_platform():
+    lines = []
+    ok, summary = run_demo(speedup=2.0, cycles=1, timeout_s=120.0, echo=lines.append)
+    assert ok, summary + "\n" + "\n".join(lines[-30:])
+    assert summary.startswith("demo OK: 1/1 landed on the platform, 0 re-localizations")
+    assert any("LANDING -> LANDED: touchdown" in line for line in lines)

@@ -1,7 +1,5 @@
 """Every transition of the mission state machine (section 3.1, Figure 2)."""
-import dataclasses
 
-import pytest
 
 from companion.control import ControlConfig
 from companion.mission import (

@@ -1,0 +1,216 @@
+"""A test rig for the flight service: the mock in a thread, the service in another, links that can fail.
+
+The service (companion.app.Service) flies the mock over real TCP sockets: MAVLink through a relay that can
+go silent (a radio dropout) and, when asked for, camera frames through a relay that can freeze (a stalled
+camera). A ground
+station's view of the mock comes from its second MAVLink port; signals go through companion.signal, as
+`companion signal` sends them.
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import selectors
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from companion.app import Service
+from companion.config import load_config
+from companion.link import LinkError, MavlinkLink
+from companion.signal import send_signal
+from sitl_mock.runner import Runner
+from sitl_mock.scenario import Scenario
+
+SPEEDUP = 2.0
+# Mock, service and relays share this process and its two cores with the test: the camera at 30 Hz
+# instead of 60 halves the rendering and detection load. These tests judge the service's decisions;
+# tracking accuracy is measured at 60 Hz by the campaigns, and the demo flies 60 Hz over two processes.
+TEST_CAMERA_HZ = 30.0
+BUFFER_BYTES = 256 * 1024
+
+
+class Relay(threading.Thread):
+    """TCP relay from a local port to target. silent(): bytes are read and thrown away both ways (the
+    connection stays up, as over a radio that lost its link); frozen(): nothing is read any more (the
+    sender's buffers fill). resume() restores the flow."""
+
+    def __init__(self, target: tuple[str, int]):
+        super().__init__(daemon=True)
+        self.target = target
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.mode = "flow"
+        self._halt = threading.Event()
+        self._pairs: list[tuple[socket.socket, socket.socket]] = []
+        self.start()
+
+    def silent(self) -> None:
+        self.mode = "silent"
+
+    def frozen(self) -> None:
+        self.mode = "frozen"
+
+    def resume(self) -> None:
+        self.mode = "flow"
+
+    def run(self) -> None:
+        sel = selectors.DefaultSelector()
+        self.listener.setblocking(False)
+        sel.register(self.listener, selectors.EVENT_READ)
+        peers: dict[socket.socket, socket.socket] = {}
+        while not self._halt.is_set():
+            if self.mode == "frozen":
+                time.sleep(0.01)
+                continue
+            for key, _ in sel.select(0.01):
+                sock = key.fileobj
+                if sock is self.listener:
+                    client, _ = self.listener.accept()
+                    # Small buffers both ways, as the frame stream's own ends have: no stale frames queue here.
+                    client.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
+                    upstream = socket.socket()
+                    upstream.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, BUFFER_BYTES)
+                    upstream.connect(self.target)
+                    for s in (client, upstream):
+                        s.setblocking(True)
+                        sel.register(s, selectors.EVENT_READ)
+                    peers[client], peers[upstream] = upstream, client
+                    self._pairs.append((client, upstream))
+                    continue
+                try:
+                    data = sock.recv(1 << 20)
+                except OSError:
+                    data = b""
+                if not data:
+                    for s in (sock, peers[sock]):
+                        sel.unregister(s)
+                        s.close()
+                    continue
+                if self.mode == "flow":
+                    try:
+                        peers[sock].sendall(data)
+                    except OSError:
+                        pass
+        for a, b in self._pairs:
+            a.close()
+            b.close()
+        self.listener.close()
+
+    def close(self) -> None:
+        self._halt.set()
+        self.join(2.0)
+
+
+class Rig:
+    """The mock, relays for MAVLink and camera, and a Service on its own event loop in a thread."""
+
+    def __init__(self, scenario: Scenario | None = None, config: str = "sim", speedup: float = SPEEDUP,
+                 service_changes: dict | None = None, mission: str = "wait", cycles: int | None = None,
+                 log_dir=None, frame_relay: bool = False, service: bool = True):
+        scenario = scenario or Scenario()
+        scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=TEST_CAMERA_HZ))
+        self.runner = Runner(scenario, speedup=speedup,
+                             endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"], frame_port=0)
+        self.runner.start()
+        self.mavlink = Relay(("127.0.0.1", self.runner.server.tcp_ports[0]))
+        self.frames = Relay(self.runner.frame_address) if frame_relay else None
+        self.gcs_url = f"tcp:127.0.0.1:{self.runner.server.tcp_ports[1]}"
+        c = load_config(config)
+        for section, changes in (service_changes or {}).items():
+            c = dataclasses.replace(c, service=dataclasses.replace(
+                c.service, **{section: dataclasses.replace(getattr(c.service, section), **changes)}))
+        self.config = c
+        self._tmp = tempfile.TemporaryDirectory(prefix="rig-logs-")
+        self.log_dir = log_dir or Path(self._tmp.name)
+        self.mission, self.cycles = mission, cycles
+        self.service: Service | None = None
+        self.exit_code: int | None = None
+        self._thread: threading.Thread | None = None
+        if service:
+            self.start_service()
+
+    @property
+    def world(self):
+        return self.runner.world
+
+    @property
+    def autopilot(self):
+        return self.runner.autopilot
+
+    def start_service(self) -> None:
+        self.service = Service(self.config, f"tcp:127.0.0.1:{self.mavlink.port}",
+                               f"sim:127.0.0.1:{self.frames.port if self.frames else self.runner.frame_address[1]}",
+                               self.mission, self.cycles,
+                               self.log_dir, handle_signals=False)
+        self.exit_code = None
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        self.exit_code = self._loop.run_until_complete(self.service.run())
+
+    def stop_service(self, timeout_s: float = 10.0) -> None:
+        """As SIGTERM does: the service stops commanding and leaves the vehicle in its hold mode."""
+        self._loop.call_soon_threadsafe(self.service.stop, "test stop")
+        self._thread.join(timeout_s)
+        assert not self._thread.is_alive(), "the service did not stop"
+
+    def start_process(self) -> subprocess.Popen:
+        """`companion run` as its own process instead of the in-process service (stop that first)."""
+        command = [sys.executable, "-m", "companion.cli", "run", "--connect", f"tcp:127.0.0.1:{self.mavlink.port}",
+                   "--camera", f"sim:127.0.0.1:{self.runner.frame_address[1]}", "--config", "sim",
+                   "--log-dir", str(self.log_dir)]
+        return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def signal(self, name: str, timeout_s: float = 5.0):
+        return asyncio.run(send_signal(self.gcs_url, name, timeout_s=timeout_s))
+
+    def signal_quietly(self, name: str) -> str | None:
+        """The answer's MAV_RESULT name, or None if nobody answered (yet)."""
+        try:
+            return self.signal(name, timeout_s=1.5).result
+        except LinkError:
+            return None
+
+    def gcs_set_mode(self, mode: str):
+        """A mode change from a ground station on the mock's second port, as a pilot would make it."""
+        async def change():
+            link = MavlinkLink(self.gcs_url, source_system=255, source_component=190)
+            try:
+                await link.connect(5.0)
+                return await link.set_mode(mode)
+            finally:
+                link.close()
+        return asyncio.run(change())
+
+    def wait_for(self, condition, sim_timeout_s: float, what: str) -> None:
+        """Wait until condition() holds, at most sim_timeout_s of simulated time."""
+        t_end = self.world.t + sim_timeout_s
+        wall_end = time.monotonic() + 3 * sim_timeout_s / self.runner.speedup + 10.0
+        while not condition():
+            if self.world.t > t_end or time.monotonic() > wall_end:
+                state = self.service.pipeline.state.value if self.service is not None else "-"
+                raise AssertionError(f"{what}: not within {sim_timeout_s:g} s of sim time "
+                                     f"(state {state}, mode {self.autopilot.mode.name})")
+            time.sleep(0.01)
+
+    def wait_state(self, state: str, sim_timeout_s: float) -> None:
+        self.wait_for(lambda: self.service.pipeline.state.value == state, sim_timeout_s, f"state {state}")
+
+    def close(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            try:
+                self.stop_service()
+            except AssertionError:
+                pass
+        self._tmp.cleanup()
+        self.mavlink.close()
+        if self.frames is not None:
+            self.frames.close()
+        self.runner.stop()

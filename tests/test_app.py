@@ -1,0 +1,180 @@
+"""The flight service against the mock, over MAVLink and the frame stream: signals and safety cases.
+
+Each test flies the mock (sped up) with the companion service in-process; the outcome is judged by the
+mock's ground truth and by what the autopilot model did, never by the service's own word alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from companion.config import load_config
+from companion.config_loader import ConfigError
+from sitl_mock.autopilot import Mode
+from sitl_mock.scenario import Scenario
+from sitl_mock.sensors import SensorConfig
+from tests.flight_rig import Rig
+
+# Every test's flight starts the same way: signal takeoff, climb to 4 m over the deck, track it.
+TAKEOFF_TO_TRACKING_S = 20.0
+
+
+@pytest.fixture
+def rig():
+    rig = Rig()
+    yield rig
+    rig.close()
+
+
+def take_off(rig: Rig) -> None:
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+    rig.wait_for(lambda: rig.service.preflight(rig.service.link, rig.service.link.autopilot_time()) == [],
+                 10.0, "preflight checks pass")
+    result = rig.signal("takeoff")
+    assert result.result == "ACCEPTED"
+    rig.wait_state("TRACKING", TAKEOFF_TO_TRACKING_S)
+
+
+def deck_offset_m(rig: Rig) -> float:
+    return float(sum(v * v for v in rig.world.offset_from_deck()) ** 0.5)
+
+
+def test_signals_fly_a_full_cycle_onto_the_moving_deck(rig):
+    assert rig.signal("land").result == "TEMPORARILY_REJECTED"          # not flying yet
+    take_off(rig)
+    assert rig.autopilot.mode == Mode.GUIDED and rig.world.contact is None
+    rig.wait_for(lambda: rig.service.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
+    assert rig.signal("land").result == "ACCEPTED"
+    rig.wait_state("LANDING", 2.0)
+    rig.wait_for(lambda: not rig.autopilot.armed, 30.0, "touchdown and disarm")
+    touchdown = rig.world.touchdowns[-1]
+    assert touchdown.on_deck and not touchdown.crashed
+    assert rig.world.contact == "deck"                  # disarmed on the deck, which carries it on
+    assert rig.service.pipeline.state.value == "LANDED"
+
+
+def test_abort_during_landing_climbs_back_and_tracks(rig):
+    take_off(rig)
+    rig.wait_for(lambda: rig.service.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
+    rig.signal("land")
+    rig.wait_for(lambda: rig.service.pipeline.state.value == "LANDING" and rig.world.truth.p_world[2] > -3.5,
+                 15.0, "descending")
+    assert rig.signal("abort").result == "ACCEPTED"
+    rig.wait_state("TRACKING", 2.0)
+    rig.wait_for(lambda: -rig.world.truth.p_world[2] - 0.5 > 3.8, 10.0, "back at 4 m above the deck")
+    assert rig.world.contact is None and deck_offset_m(rig) < 0.6
+
+
+def test_takeoff_is_denied_with_a_reason_when_the_camera_delivers_nothing():
+    rig = Rig(frame_relay=True)
+    rig.frames.frozen()
+    rig.wait_for(lambda: rig.service.camera is not None and rig.service.link is not None
+                 and rig.service.camera.frozen_for_s(rig.service.link.autopilot_time()) > 1.0, 5.0, "camera silent")
+    try:
+        assert rig.signal("takeoff").result == "DENIED"
+        assert not rig.autopilot.armed and rig.service.pipeline.state.value == "LANDED"
+    finally:
+        rig.close()
+
+
+def test_pilot_taking_over_stops_the_setpoints_at_once_and_takeoff_resumes(rig):
+    take_off(rig)
+    assert rig.gcs_set_mode("LOITER").accepted                              # the pilot's ground station
+    # The mode comes in the autopilot's 1 Hz HEARTBEAT; in between ArduCopter ignores setpoints outside GUIDED.
+    rig.wait_for(lambda: rig.service.suspended, 1.5, "the service notices")
+    ignored = rig.autopilot.ignored_setpoints                                # setpoints outside GUIDED
+    t0 = rig.world.t
+    rig.wait_for(lambda: rig.world.t > t0 + 2.0, 5.0, "2 s in LOITER")
+    assert rig.autopilot.ignored_setpoints == ignored                        # not one setpoint more
+    assert rig.autopilot.mode == Mode.LOITER                                 # the pilot's mode is left alone
+    assert rig.signal("takeoff").result == "ACCEPTED"
+    rig.wait_for(lambda: rig.autopilot.mode == Mode.GUIDED and rig.service.in_control, 3.0, "GUIDED again, ours")
+    rig.wait_state("TRACKING", 15.0)
+    rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
+
+
+def test_autopilot_link_lost_stops_commanding_then_reconnects_and_resumes(rig):
+    take_off(rig)
+    rig.mavlink.silent()
+    rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 6.0, "link declared lost")
+    assert not rig.service.in_control
+    rig.mavlink.resume()
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 20.0, "reconnected")
+    rig.wait_state("TRACKING", 20.0)                    # resumed from the air: re-localized, tracking
+    assert rig.world.contact is None and rig.autopilot.mode == Mode.GUIDED
+    rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
+
+
+def test_camera_frozen_relocalizes_then_holds_in_brake_and_reports():
+    rig = Rig(frame_relay=True)
+    try:
+        take_off(rig)
+        rig.frames.frozen()
+        rig.wait_state("RELOCALIZING", 2.0)
+        rig.wait_for(lambda: rig.autopilot.mode == Mode.BRAKE, 6.0, "hold in BRAKE")
+        assert rig.service.suspended and not rig.service.in_control
+        assert rig.world.contact is None                # holding in the air, not flying home (RTL)
+    finally:
+        rig.close()
+
+
+def process_take_off(rig: Rig):
+    """`companion run` as its own process, flown up to 4 m by an operator's takeoff signal."""
+    proc = rig.start_process()
+    rig.wait_for(lambda: rig.signal_quietly("takeoff") == "ACCEPTED", 15.0, "the process takes a takeoff signal")
+    rig.wait_for(lambda: -rig.world.truth.p_world[2] - 0.5 > 3.5 and rig.autopilot.mode == Mode.GUIDED,
+                 TAKEOFF_TO_TRACKING_S, "at 4 m in GUIDED")
+    return proc
+
+
+def test_restart_mid_flight_resumes_from_the_air_and_never_assumes_landed():
+    rig = Rig(service=False)
+    try:
+        proc = process_take_off(rig)
+        proc.kill()                                      # a crash: no cleanup, no hold
+        proc.wait(5)
+        rig.start_service()
+        rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+        rig.wait_for(lambda: rig.service.pipeline.state.value in ("RELOCALIZING", "TRACKING"), 3.0, "resumed")
+        rig.wait_state("TRACKING", 20.0)
+        assert rig.world.contact is None and rig.autopilot.armed
+        rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
+    finally:
+        rig.close()
+
+
+def test_sigterm_in_flight_leaves_the_vehicle_holding_in_brake():
+    rig = Rig(service=False)
+    try:
+        proc = process_take_off(rig)
+        proc.terminate()                                 # SIGTERM, as systemd stops the service
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out
+        assert "switching to BRAKE" in out
+        assert rig.autopilot.mode == Mode.BRAKE and rig.autopilot.armed
+        assert rig.world.contact is None
+    finally:
+        rig.close()
+
+
+def test_battery_low_with_the_deck_in_view_lands_on_it():
+    # 200 mAh at 12 A: about 1 % every 0.6 s of flight; 85 % comes during tracking.
+    scenario = Scenario(world=dataclasses.replace(Scenario().world, sensors=SensorConfig(battery_capacity_mah=200.0)))
+    rig = Rig(scenario, service_changes={"safety": {"battery_low_pct": 80.0}})
+    try:
+        take_off(rig)
+        rig.wait_state("LANDING", 15.0)
+        rig.wait_for(lambda: not rig.autopilot.armed, 30.0, "touchdown and disarm")
+        assert rig.world.touchdowns[-1].on_deck and rig.world.contact == "deck"
+        assert rig.signal("takeoff").result == "DENIED"                     # not again on a low battery
+    finally:
+        rig.close()
+
+
+def test_rtl_is_not_a_hold_mode():
+    config = load_config("sim")
+    with pytest.raises(ConfigError, match="RTL"):
+        from companion.config import config_from_dict
+        config_from_dict({"service": {"safety": {"hold_mode": "RTL"}}})
+    assert config.service.safety.hold_mode == "BRAKE"
