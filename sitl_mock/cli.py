@@ -118,12 +118,24 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="serve the simulated vehicle over MAVLink (the default)")
     add_run_arguments(run)
     run.set_defaults(func=cmd_run)
-    demo = commands.add_parser("demo", help="fly a scripted flight against the mock over MAVLink and report it")
-    demo.add_argument("--speedup", type=_non_negative, default=4.0, metavar="N",
-                      help="simulated seconds per wall second; 0 = as fast as possible (default 4)")
+    demo = commands.add_parser("demo", help="the mock and `companion run` as two processes over MAVLink: "
+                                            "takeoff-track-land cycles on the circle, judged by ground truth")
+    demo.add_argument("--speedup", type=_positive_float, default=2.0, metavar="N",
+                      help="simulated seconds per wall second (default 2; the companion runs in real time "
+                           "on the autopilot's clock, so it must keep up)")
+    demo.add_argument("--cycles", type=_positive_int, default=3, metavar="N", help="attempts (default 3)")
+    demo.add_argument("--config", default="sim", metavar="NAME_OR_YAML",
+                      help="the companion's configuration (default: sim)")
     demo.set_defaults(func=cmd_demo)
     add_campaign_parser(commands)
     return parser
+
+
+def _positive_float(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -225,9 +237,9 @@ def _json_safe(value):
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from sitl_mock.demo import main as demo_main   # imports pymavlink with MAVLink 2 selected
+    from sitl_mock.demo import main as demo_main
 
-    return demo_main(speedup=args.speedup)
+    return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -141,7 +141,7 @@ def _relay(proc: subprocess.Popen, echo) -> None:
         echo("  | " + line)
 
 
-def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES) -> int:
-    ok, summary = run_demo(speedup, cycles, echo=lambda text: print(text, flush=True))
+def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, config: str = "sim") -> int:
+    ok, summary = run_demo(speedup, cycles, config=config, echo=lambda text: print(text, flush=True))
     print(summary, flush=True)
     return 0 if ok else 1
