@@ -42,7 +42,7 @@ from companion import sd_notify
 from companion.camera import CameraError, CameraReader, Frame
 from companion.config import CompanionConfig
 from companion.cycle_mission import CycleMission
-from companion.flight_log import FlightLog, Recorder, RecordingError
+from companion.flight_log import BackgroundRecorder, FlightLog, Recorder, RecordingError
 from companion.link import LinkError, MavlinkLink, OperatorSignal, parse_connection
 from companion.mission import LANDED_ON_GROUND, MODE_GUIDED, AutopilotRequest, State
 from companion.pipeline import Command, Observation, Pipeline, initial_state
@@ -70,8 +70,10 @@ class Stats:
         cpu = resource.getrusage(resource.RUSAGE_SELF)
         cpu_pct = 100.0 * (cpu.ru_utime + cpu.ru_stime) / wall_s if wall_s > 0 else math.nan
         dropped = camera.dropped if camera is not None else 0
+        skipped = camera.skipped if camera is not None else 0
         lat, step = list(self.capture_to_setpoint_s), list(self.step_wall_s)
-        return (f"frames {self.frames} (dropped {dropped}, steps without a frame {self.steps_without_frame}); "
+        return (f"frames {self.frames} (dropped {dropped}, never received {skipped}, "
+                f"steps without a frame {self.steps_without_frame}); "
                 f"capture-to-setpoint median {pct(lat, 50)} ms p99 {pct(lat, 99)} ms (autopilot time); "
                 f"step median {pct(step, 50)} ms p99 {pct(step, 99)} ms; CPU {cpu_pct:.0f}% of one core")
 
@@ -96,7 +98,8 @@ class Service:
         self.cycles = CycleMission(cycle_config) if mission == "cycles" else None
         self.flight_log = FlightLog(log_dir or Path(s.log.folder), s.log.max_bytes_per_flight,
                                     s.log.max_total_bytes)
-        self.recorder = Recorder(record_dir, s.log.record_max_bytes) if record_dir is not None else None
+        self.recorder = BackgroundRecorder(Recorder(record_dir, s.log.record_max_bytes)) \
+            if record_dir is not None else None
         self.stats = Stats()
         self.link: MavlinkLink | None = None
         self.camera: CameraReader | None = None
@@ -115,6 +118,7 @@ class Service:
         self._last_seq: int | None = None
         self._flight_open = False
         self._streaming = False
+        self._touched_down = False        # the mission's own touchdown: its disarm requests go out
 
     # -- life cycle -------------------------------------------------------------------------------------
     async def run(self) -> int:
@@ -225,6 +229,9 @@ class Service:
         self.flight_log.end_flight()
         if self.recorder is not None:
             self.recorder.close()
+            r = self.recorder.recorder
+            log.info("recording in %s: %d frames written, %d skipped (queue full), %d past its cap", r.folder,
+                     r.frames_written, self.recorder.frames_skipped, r.frames_dropped)
         if self.camera is not None:
             self.camera.stop()
         if link is not None:
@@ -245,6 +252,8 @@ class Service:
             self._say("WARNING", f"airborne at start: {'re-localizing' if ours else 'waiting for takeoff signal'}")
             if ours:
                 self._take_control()
+        else:
+            self.in_control = self.suspended = False
         while not self._stop.is_set():
             self._check_link(link)
             frame = await self.camera.next_frame(self._last_seq, FRAME_WAIT_S) if self.camera else None
@@ -342,8 +351,15 @@ class Service:
         elif self.in_control and mode != MODE_GUIDED:
             self._pilot_took_over(link)
             return
+        if any(event.endswith(": touchdown") for event in command.events):
+            self._touched_down = True
+        elif command.state != State.LANDED:
+            self._touched_down = False
         for request in command.requests:
-            self._perform(link, request)
+            # On the ground the core asks to disarm whenever the vehicle is armed; only after its own
+            # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
+            if request.kind != "disarm" or self._touched_down:
+                self._perform(link, request)
         if not self.in_control:
             return
         if command.v_level is not None:
@@ -522,6 +538,8 @@ class Service:
         position = link.local_position
         if position is None or now - position.t > s.max_position_age_s:
             problems.append("no local position (EKF)")
+        if link.ekf is not None and not link.ekf.healthy:
+            problems.append(f"EKF not healthy (flags {link.ekf.flags:#x}, variance {link.ekf.worst_variance:.2f})")
         rangefinder = link.rangefinder
         if rangefinder is None or abs(now - rangefinder.t) > s.max_range_age_s:
             problems.append("rangefinder silent")

@@ -49,7 +49,9 @@ import io
 import json
 import logging
 import math
+import queue
 import re
+import threading
 from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
@@ -373,6 +375,38 @@ class Recorder:
             return False
         self.bytes_written += len(data)
         return True
+
+
+class BackgroundRecorder:
+    """A Recorder fed from the flight loop, encoding and writing in a thread of its own: a PNG of a VGA
+    frame takes milliseconds, which the loop cannot spend at 60 Hz. Frames that find the queue full are
+    dropped, counted in `frames_skipped`: the recording thins out, the flight does not slow down."""
+
+    def __init__(self, recorder: Recorder, queue_frames: int = 8):
+        self.recorder = recorder
+        self.frames_skipped = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_frames)
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    def write(self, frame: Frame, telemetry: Telemetry) -> None:
+        try:
+            self._queue.put_nowait((frame, telemetry))
+        except queue.Full:
+            self.frames_skipped += 1
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued, then close the recording."""
+        self._queue.put((None, None))
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            frame, telemetry = self._queue.get()
+            if frame is None:
+                self.recorder.close()
+                return
+            self.recorder.write(frame, telemetry)
 
 
 def read_recording(folder: str | Path,

@@ -68,8 +68,12 @@ _MODE_NAMES = {number: name for name, number in ARDUCOPTER_MODES.items()}
 # Message rates in Hz of autopilot time; 0 or less turns a message off.
 DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0, "DISTANCE_SENSOR": 10.0, "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5,
+    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "EKF_STATUS_REPORT": 2.0,
 }
+# EKF_STATUS_REPORT flags a local-position flight needs: attitude, horizontal velocity, relative
+# horizontal and absolute vertical position.
+EKF_NEEDED_FLAGS = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL
+                    | mavlink.EKF_POS_VERT_ABS)
 
 # Operator signals: commands a ground station addresses to our component.
 OPERATOR_COMMANDS = {
@@ -229,6 +233,18 @@ class Battery:
     t: float | None
     voltage_v: float | None
     remaining_pct: float | None
+
+
+@dataclass(frozen=True)
+class EkfStatus:
+    t: float | None
+    flags: int                                    # EKF_STATUS_FLAGS
+    worst_variance: float                         # the largest of its variances; 1.0 is ArduPilot's failsafe level
+
+    @property
+    def healthy(self) -> bool:
+        return (self.flags & EKF_NEEDED_FLAGS == EKF_NEEDED_FLAGS and not self.flags & mavlink.EKF_UNINITIALIZED
+                and self.worst_variance < 1.0)
 
 
 @dataclass(frozen=True)
@@ -448,6 +464,7 @@ class MavlinkLink:
         self.rangefinder: Rangefinder | None = None
         self.home: Home | None = None
         self.battery: Battery | None = None
+        self.ekf: EkfStatus | None = None                  # None: the autopilot does not report it
         self._attitudes: History[Attitude] = History(history_s, interpolate_attitude)
         self._positions: History[LocalPosition] = History(history_s, interpolate_position)
         self._conn = None
@@ -471,6 +488,7 @@ class MavlinkLink:
             "SYS_STATUS": self._on_sys_status,
             "BATTERY_STATUS": self._on_battery_status,
             "HOME_POSITION": self._on_home_position,
+            "EKF_STATUS_REPORT": self._on_ekf_status_report,
             "COMMAND_ACK": self._on_command_ack,
             "TIMESYNC": self._on_timesync,
             "STATUSTEXT": self._on_statustext,
@@ -764,6 +782,13 @@ class MavlinkLink:
 
     def _set_battery(self, mono: float, voltage_v: float | None, remaining: int) -> None:
         self.battery = Battery(self.timeline.at(mono), voltage_v, float(remaining) if remaining >= 0 else None)
+
+    def _on_ekf_status_report(self, msg, mono: float) -> None:
+        variances = (msg.velocity_variance, msg.pos_horiz_variance, msg.pos_vert_variance, msg.compass_variance)
+        if not _finite(*variances):
+            self.counters.bad_values += 1
+            return
+        self.ekf = EkfStatus(self.timeline.at(mono), msg.flags, max(variances))
 
     def _on_home_position(self, msg, mono: float) -> None:
         if not _finite(msg.x, msg.y, msg.z):

@@ -45,6 +45,7 @@ class MissionConfig:
     loss_timeout_s: float = 0.5            # section 3.1: no detection for this long -> re-localize
     landing_error_max_m: float = 0.25      # section 3.1: horizontal error above this ...
     landing_error_below_m: float = 0.7     # ... while the rangefinder reads below this -> re-localize
+    landing_error_persist_s: float = 0.0   # ... for at least this long (0: one frame, as the paper)
     tracking_height_tol_m: float = 0.15    # "nominal height reached"
     relocalize_ceiling_m: float = 10.0     # stop climbing here, hold and report the platform lost
     takeoff_altitude_m: float = 4.0        # NAV_TAKEOFF altitude above home (the deck)
@@ -94,6 +95,7 @@ class MissionOutput:
 class _Memory:
     last_seen_t: float | None = None
     low_range_since: float | None = None
+    high_error_since: float | None = None  # LANDING: since when the error has been above the limit
     ready_to_land: bool = False            # at nominal height since (re-)acquisition
     lost: bool = False
     last_request: dict[str, float] = field(default_factory=dict)
@@ -111,6 +113,7 @@ class Mission:
         self.state = state
         if state != State.LANDED:
             self.m.low_range_since = None
+        self.m.high_error_since = None
 
     def _request(self, t: float, kind: str, value=None) -> AutopilotRequest | None:
         last = self.m.last_request.get(kind)
@@ -161,8 +164,7 @@ class Mission:
         on_deck = on_deck_range or x.landed_state == LANDED_ON_GROUND    # the camera cannot see the deck it sits on
         if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck:
             self._go(State.RELOCALIZING, events, f"platform not seen for {c.loss_timeout_s:g} s")
-        if (self.state == State.LANDING and x.range_m is not None and x.range_m < c.landing_error_below_m
-                and x.measured_error_m is not None and x.measured_error_m > c.landing_error_max_m):
+        if self.state == State.LANDING and self._landing_error_too_large(x):
             self._go(State.RELOCALIZING, events,
                      f"error {x.measured_error_m:.2f} m > {c.landing_error_max_m:g} m below {c.landing_error_below_m:g} m")
 
@@ -202,6 +204,20 @@ class Mission:
             return self._out(vz, not on_deck_range, requests, events)
 
         return self._out(None, False, requests, events)
+
+    def _landing_error_too_large(self, x: MissionInputs) -> bool:
+        """The error trigger of section 3.1, held for landing_error_persist_s: a frame without a measurement
+        neither starts nor ends the interval, a frame with a small error ends it."""
+        c, m = self.config, self.m
+        low = x.range_m is not None and x.range_m < c.landing_error_below_m
+        if not low or (x.measured_error_m is not None and x.measured_error_m <= c.landing_error_max_m):
+            m.high_error_since = None
+            return False
+        if x.measured_error_m is None:
+            return False
+        if m.high_error_since is None:
+            m.high_error_since = x.t
+        return x.t - m.high_error_since >= c.landing_error_persist_s
 
     def _touchdown(self, x: MissionInputs) -> bool:
         c, m = self.config, self.m

@@ -48,8 +48,34 @@ mission:                        # section 3.1
                                   # well inside the deck (measured: docs/design-notes.md); 0.35 m keeps 0.15 m to
                                   # the deck's edge (half side 0.5 m)
   landing_error_below_m: 0.7
+  landing_error_persist_s: 0.1    # (differs) only an error that lasts 0.1 s (6 frames) aborts: single-frame
+                                  # outliers of a clipped deck 0.5 m below the camera aborted landings whose
+                                  # true error was 0.21 m (docs/design-notes.md)
 cycles:                         # section 4.2.3
   attempts: 50
   land_after_s: 10.0
   land_after: takeoff
   rest_s: 1.0
+service:                        # the flight service around the core (companion run); not in the paper
+  link:                         # MAVLink to the autopilot
+    connect: tcp:127.0.0.1:5760 # pymavlink form; --connect overrides it
+    component_id: 191           # MAV_COMP_ID_ONBOARD_COMPUTER: operator signals are addressed to it
+    setpoint_rate_hz: 20.0      # velocity setpoints resent at this rate while in control (>= 10)
+    setpoint_hold_s: 0.5        # a setpoint older than this is replaced by a stop
+    heartbeat_timeout_s: 3.0    # no autopilot heartbeat for this long: stop commanding, reconnect
+    connect_timeout_s: 60.0     # give up (exit 1: systemd restarts the service) after this long
+  camera:
+    source: sim:127.0.0.1:5600  # --camera overrides it; a device, file, URL, gst: pipeline or sim:
+    width: 640                  # asked of a device (section 4.1: the AR.Drone's bottom camera)
+    height: 480
+    fps: 60.0
+    latency_s: 0.0              # exposure to arrival of a real camera, taken off its arrival stamp
+  safety:
+    hold_mode: BRAKE            # the safe state when the service gives up control: BRAKE, LOITER or LAND, never RTL
+    camera_hold_after_s: 3.0    # no frames for this long in flight: hold and report
+    battery_low_pct: 20.0       # land on the platform if in view, else hold; no takeoff below it
+  log:
+    folder: logs                # one CSV per flight; --log-dir overrides it
+    max_bytes_per_flight: 50000000
+    max_total_bytes: 500000000  # the oldest flights are deleted to stay under this
+    record_max_bytes: 2000000000  # --record: frames and telemetry

@@ -45,6 +45,7 @@ mission:                        # section 3.1
   loss_timeout_s: 0.5           # no detection for 0.5 s -> re-localize
   landing_error_max_m: 0.25     # error above 0.25 m ...
   landing_error_below_m: 0.7    # ... while the sonar reads below 0.7 m -> re-localize
+  landing_error_persist_s: 0.0  # at once, in the frame that shows it
 cycles:                         # section 4.2.3: land 10 s after takeoff, rest 1 s, 50 attempts
   attempts: 50
   land_after_s: 10.0

@@ -73,7 +73,7 @@ _TIME_EPS_S = 1e-9
 _ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
     "HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
     "DISTANCE_SENSOR", "SCALED_IMU", "RAW_IMU", "BATTERY_STATUS", "EXTENDED_SYS_STATE",
-    "HOME_POSITION", "AUTOPILOT_VERSION",
+    "HOME_POSITION", "AUTOPILOT_VERSION", "EKF_STATUS_REPORT",
 )}
 
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM id -> message ids), ArduCopter's grouping of what we send.
@@ -82,7 +82,7 @@ STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (_ID["SYS_STATUS"], _ID["EXTENDED_SYS_STATE"]),
     mavlink.MAV_DATA_STREAM_POSITION: (_ID["LOCAL_POSITION_NED"], _ID["GLOBAL_POSITION_INT"]),
     mavlink.MAV_DATA_STREAM_EXTRA1: (_ID["ATTITUDE"],),
-    mavlink.MAV_DATA_STREAM_EXTRA3: (_ID["DISTANCE_SENSOR"], _ID["BATTERY_STATUS"]),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (_ID["DISTANCE_SENSOR"], _ID["BATTERY_STATUS"], _ID["EKF_STATUS_REPORT"]),
 }
 HEARTBEAT_INTERVAL_S = 1.0
 
@@ -325,6 +325,7 @@ class MavlinkServer:
             _ID["EXTENDED_SYS_STATE"]: self._extended_sys_state,
             _ID["HOME_POSITION"]: self._home_position,
             _ID["AUTOPILOT_VERSION"]: self._autopilot_version,
+            _ID["EKF_STATUS_REPORT"]: self._ekf_status_report,
         }
         self._handlers = {
             "HEARTBEAT": lambda client, msg: None,
@@ -768,6 +769,16 @@ class MavlinkServer:
         return self._mav.battery_status_encode(
             0, mavlink.MAV_BATTERY_FUNCTION_UNKNOWN, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
             _i16(b.current_a * 100.0), _clamp(b.consumed_mah, 0, 2**31 - 1), -1, int(b.remaining_pct))
+
+    def _ekf_status_report(self, client: _Client, fresh_only: bool):
+        # The simulated EKF is always converged: every solution ArduCopter reports for a good GPS-free
+        # local fix, with small variances (ArduPilot scales them so that 1.0 is its failsafe threshold).
+        if self.autopilot.world.sensors.ekf is None:
+            return None
+        flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
+                 | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
+                 | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS)
+        return self._mav.ekf_status_report_encode(flags, 0.05, 0.05, 0.05, 0.02, 0.0)
 
     def _extended_sys_state(self, client: _Client, fresh_only: bool):
         return self._mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(self.autopilot.landed_state))

@@ -178,16 +178,19 @@ class Rig:
         except LinkError:
             return None
 
-    def gcs_set_mode(self, mode: str):
-        """A mode change from a ground station on the mock's second port, as a pilot would make it."""
-        async def change():
+    def gcs(self, action):
+        """action(link) on a ground station's link to the mock's second port (a pilot's commands)."""
+        async def run():
             link = MavlinkLink(self.gcs_url, source_system=255, source_component=190)
             try:
                 await link.connect(5.0)
-                return await link.set_mode(mode)
+                return await action(link)
             finally:
                 link.close()
-        return asyncio.run(change())
+        return asyncio.run(run())
+
+    def gcs_set_mode(self, mode: str):
+        return self.gcs(lambda link: link.set_mode(mode))
 
     def wait_for(self, condition, sim_timeout_s: float, what: str) -> None:
         """Wait until condition() holds, at most sim_timeout_s of simulated time."""

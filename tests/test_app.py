@@ -6,8 +6,10 @@ mock's ground truth and by what the autopilot model did, never by the service's 
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import pytest
+from pymavlink import mavutil
 
 from companion.config import load_config
 from companion.config_loader import ConfigError
@@ -52,6 +54,33 @@ def test_signals_fly_a_full_cycle_onto_the_moving_deck(rig):
     assert touchdown.on_deck and not touchdown.crashed
     assert rig.world.contact == "deck"                  # disarmed on the deck, which carries it on
     assert rig.service.pipeline.state.value == "LANDED"
+
+
+def test_a_vehicle_armed_by_hand_on_the_deck_stays_armed(rig):
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+    assert rig.gcs_set_mode("LOITER").accepted
+    assert rig.gcs(lambda link: link.arm()).accepted
+    t0 = rig.world.t
+    rig.wait_for(lambda: rig.world.t > t0 + 3.0, 5.0, "3 s on the deck")
+    assert rig.autopilot.armed                          # the companion did not disarm the pilot's vehicle
+
+
+def test_a_ground_station_sees_the_state_changes_and_the_tracking_error(rig):
+    gcs = mavutil.mavlink_connection(rig.gcs_url, source_system=254, source_component=190)
+    try:
+        take_off(rig)
+        texts, errors = [], []
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not (errors and any("TRACKING" in t for t in texts)):
+            msg = gcs.recv_match(type=["STATUSTEXT", "NAMED_VALUE_FLOAT"], blocking=True, timeout=0.5)
+            if msg is not None and msg.get_type() == "STATUSTEXT":
+                texts.append(msg.text)
+            elif msg is not None and msg.name == "err_xy":
+                errors.append(msg.value)
+        assert any("TAKING_OFF -> TRACKING" in t for t in texts), texts
+        assert errors and all(0.0 <= e < 1.0 for e in errors)             # tracking the deck, within a metre
+    finally:
+        gcs.close()
 
 
 def test_abort_during_landing_climbs_back_and_tracks(rig):

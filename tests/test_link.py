@@ -8,6 +8,7 @@ the wall-clock limits are only there to fail a broken test instead of hanging.
 from __future__ import annotations
 
 import asyncio
+import os
 import math
 import random
 import socket
@@ -20,6 +21,7 @@ from companion.link import (
     Attitude,
     CommandTimeout,
     ConnectionSpec,
+    EkfStatus,
     History,
     LinkError,
     MavlinkLink,
@@ -325,10 +327,24 @@ def test_request_streams_brings_attitude_local_position_and_rangefinder(mock):
             assert link.rangefinder.in_range and 0.01 <= link.rangefinder.distance_m < 0.3   # on the deck
             assert link.vehicle.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
             assert link.battery.voltage_v > 10.0
+            await until(lambda: link.ekf is not None, "EKF status")
+            assert link.ekf.healthy
         finally:
             link.close()
 
     run(scenario())
+
+
+@pytest.mark.parametrize("flags, variance, healthy", [
+    (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_VERT_ABS, 0.1,
+     True),
+    (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_VERT_ABS, 0.1, False),   # no position
+    (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_VERT_ABS, 1.2,
+     False),                                                                                     # failsafe variance
+    (0x3FF | mavlink.EKF_UNINITIALIZED, 0.1, False),
+])
+def test_ekf_health_needs_position_flags_and_variances_below_the_failsafe(flags, variance, healthy):
+    assert EkfStatus(0.0, flags, variance).healthy is healthy
 
 
 def test_autopilot_time_tracks_sim_time_at_ten_times_real_time(mock):
@@ -439,3 +455,30 @@ def test_a_ground_station_command_to_our_component_arrives_as_an_operator_signal
             link.close()
 
     run(scenario())
+
+
+def test_a_serial_port_carries_the_link():
+    """A pseudo-terminal stands in for /dev/ttyACM0: the autopilot's heartbeat arrives over it."""
+    controller, port = os.openpty()
+    autopilot = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    heartbeat = autopilot.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                           mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mavlink.MAV_STATE_STANDBY)
+
+    async def scenario():
+        link = MavlinkLink(f"{os.ttyname(port)},115200")
+        connecting = asyncio.ensure_future(link.connect(timeout_s=5.0))
+        try:
+            while not connecting.done():
+                os.write(controller, heartbeat.pack(autopilot))
+                await asyncio.sleep(0.05)
+            await connecting
+            assert link.connected and link.target == (1, 1)
+            assert link.spec.kind == "serial" and link.spec.baud == 115200
+        finally:
+            link.close()
+
+    try:
+        run(scenario())
+    finally:
+        os.close(controller)
+        os.close(port)

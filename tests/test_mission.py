@@ -1,6 +1,5 @@
 """Every transition of the mission state machine (section 3.1, Figure 2)."""
 
-
 from companion.control import ControlConfig
 from companion.mission import (
     LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Mission, MissionConfig, MissionInputs, State,
@@ -88,6 +87,17 @@ def test_large_error_close_to_the_deck_relocalizes():
     assert m.step(inputs(0.1, range_m=0.9, height_m=0.9, measured_error_m=0.4)).state == State.LANDING
     assert m.step(inputs(0.2, range_m=0.6, height_m=0.6, measured_error_m=0.2)).state == State.LANDING
     assert m.step(inputs(0.3, range_m=0.6, height_m=0.6, measured_error_m=0.3)).state == State.RELOCALIZING
+
+
+def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():
+    m = mission(State.LANDING, landing_error_persist_s=0.1)
+    spike = dict(range_m=0.6, height_m=0.6, measured_error_m=0.4)
+    assert m.step(inputs(0.00, **spike)).state == State.LANDING
+    assert m.step(inputs(0.05, range_m=0.6, height_m=0.6, measured_error_m=0.2)).state == State.LANDING
+    assert m.step(inputs(0.10, **spike)).state == State.LANDING                  # the spike was reset
+    assert m.step(inputs(0.15, seen=False, range_m=0.6, height_m=0.6, measured_error_m=None)).state == State.LANDING
+    assert m.step(inputs(0.19, **spike)).state == State.LANDING                  # 0.09 s high: not yet
+    assert m.step(inputs(0.20, **spike)).state == State.RELOCALIZING              # 0.1 s high, a gap in between
 
 
 def test_relocalizing_returns_to_tracking_when_seen_and_lands_only_after_reaching_4_m_again():
