@@ -59,6 +59,7 @@ class Stats:
     """Figures for the exit report: frame-to-setpoint latency, step cost, frames, CPU."""
 
     capture_to_setpoint_s: deque = field(default_factory=lambda: deque(maxlen=20000))   # autopilot time
+    arrival_to_setpoint_s: deque = field(default_factory=lambda: deque(maxlen=20000))   # wall clock
     step_wall_s: deque = field(default_factory=lambda: deque(maxlen=20000))
     frames: int = 0
     steps_without_frame: int = 0
@@ -72,8 +73,10 @@ class Stats:
         dropped = camera.dropped if camera is not None else 0
         skipped = camera.skipped if camera is not None else 0
         lat, step = list(self.capture_to_setpoint_s), list(self.step_wall_s)
+        arrival = list(self.arrival_to_setpoint_s)
         return (f"frames {self.frames} (dropped {dropped}, never received {skipped}, "
                 f"steps without a frame {self.steps_without_frame}); "
+                f"arrival-to-setpoint median {pct(arrival, 50)} ms p99 {pct(arrival, 99)} ms; "
                 f"capture-to-setpoint median {pct(lat, 50)} ms p99 {pct(lat, 99)} ms (autopilot time); "
                 f"step median {pct(step, 50)} ms p99 {pct(step, 99)} ms; CPU {cpu_pct:.0f}% of one core")
 
@@ -368,6 +371,8 @@ class Service:
             link.send_velocity_level(*command.v_level, command.yaw_rate)
             if frame is not None:
                 self.stats.capture_to_setpoint_s.append(link.autopilot_time() - frame.t)
+                if frame.arrived_mono is not None:
+                    self.stats.arrival_to_setpoint_s.append(time.monotonic() - frame.arrived_mono)
         else:
             self._stop_streaming()
         if command.error_level is not None and command.t - self._last_status_t >= 1.0 / self.config.service.log.status_rate_hz:

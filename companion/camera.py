@@ -127,6 +127,7 @@ class Frame:
     t: float                    # capture time on the autopilot's timeline, s
     image: np.ndarray           # H x W x 3 BGR uint8; read-only for simulator frames
     t_source: str               # T_SIM or T_ARRIVAL
+    arrived_mono: float | None = None   # time.monotonic() when it was taken in (None: not from a live source)
 
 
 # -- parsing -----------------------------------------------------------------------------------------
@@ -422,7 +423,7 @@ class CameraReader:
                     self.skipped += gap
             prev_seq = h.seq
             t = h.t_sim_us / 1e6
-            self._publish(Frame(h.seq, t, image, T_SIM), arrived_t=t)
+            self._publish(Frame(h.seq, t, image, T_SIM, time.monotonic()), arrived_t=t)
 
     # -- OpenCV sources -------------------------------------------------------------------------------------------
     def _open_capture(self) -> cv2.VideoCapture:
@@ -522,6 +523,6 @@ class CameraReader:
             self.unstamped += 1
             return
         arrived_t = now - (time.monotonic() - grabbed_mono)
-        frame = Frame(self._next_seq, arrived_t - self.config.latency_s, image, T_ARRIVAL)
+        frame = Frame(self._next_seq, arrived_t - self.config.latency_s, image, T_ARRIVAL, grabbed_mono)
         self._next_seq += 1
         self._publish(frame, arrived_t)
