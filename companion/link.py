@@ -343,7 +343,7 @@ class Timeline:
 
 
 # -- short telemetry histories ----------------------------------------------------------------
-S = TypeVar("S", Attitude, LocalPosition)
+S = TypeVar("S", Attitude, LocalPosition, Rangefinder)
 
 
 class History(Generic[S]):
@@ -385,6 +385,12 @@ class History(Generic[S]):
 
     def clear(self) -> None:
         self._items.clear()
+
+
+def nearest_reading(a: Rangefinder, b: Rangefinder, f: float) -> Rangefinder:
+    """Range readings are not interpolated: between the deck and the ground a reading jumps by the deck's
+    height, and a value in between would be neither."""
+    return a if f < 0.5 else b
 
 
 def _lerp(a: float, b: float, f: float) -> float:
@@ -461,7 +467,7 @@ class MavlinkLink:
         self.target: tuple[int, int] | None = None         # the autopilot's (system, component)
         self.autopilot: int | None = None                  # MAV_AUTOPILOT of its heartbeat
         self.vehicle: Vehicle | None = None
-        self.rangefinder: Rangefinder | None = None
+        self._ranges: History[Rangefinder] = History(history_s, nearest_reading)
         self.home: Home | None = None
         self.battery: Battery | None = None
         self.ekf: EkfStatus | None = None                  # None: the autopilot does not report it
@@ -621,11 +627,16 @@ class MavlinkLink:
     def local_position(self) -> LocalPosition | None:
         return self._positions.latest
 
+    @property
+    def rangefinder(self) -> Rangefinder | None:
+        return self._ranges.latest
+
     def telemetry_at(self, t: float) -> Telemetry:
         """Telemetry for the core at time t (a frame's capture time): attitude and position at t, from
-        the history; the latest rangefinder, its age the time between its reading and t; state as now."""
+        the history; the rangefinder reading nearest t, its age the time between that reading and t (a
+        late frame keeps the reading of its own moment); state as now."""
         att, pos = self._attitudes.at(t), self._positions.at(t)
-        rf, veh, home = self.rangefinder, self.vehicle, self.home
+        rf, veh, home = self._ranges.at(t), self.vehicle, self.home
         p_local = pos.p_ned if pos is not None else None
         return Telemetry(
             roll=att.roll if att else 0.0, pitch=att.pitch if att else 0.0, yaw=att.yaw if att else 0.0,
@@ -728,7 +739,8 @@ class MavlinkLink:
             self.counters.autopilot_reboots += 1
             self._attitudes.clear()
             self._positions.clear()
-            self.rangefinder = self.home = None
+            self._ranges.clear()
+            self.home = None
             log.warning("MAVLink %s: the autopilot's clock went back to %.3f s: it rebooted", self.spec, ap_s)
 
     # -- message handlers ------------------------------------------------------------------------
@@ -765,8 +777,8 @@ class MavlinkLink:
         if msg.orientation != mavlink.MAV_SENSOR_ROTATION_PITCH_270:
             self.counters.ignored += 1    # not looking down: not a height
             return
-        self.rangefinder = rangefinder_reading(msg.time_boot_ms / 1000.0, msg.current_distance,
-                                               msg.min_distance, msg.max_distance)
+        self._ranges.add(rangefinder_reading(msg.time_boot_ms / 1000.0, msg.current_distance,
+                                             msg.min_distance, msg.max_distance))
 
     def _on_extended_sys_state(self, msg, mono: float) -> None:
         if self.vehicle is not None:

@@ -27,6 +27,7 @@ from companion.link import (
     MavlinkLink,
     Timeline,
     interpolate_attitude,
+    nearest_reading,
     parse_connection,
     rangefinder_reading,
 )
@@ -138,6 +139,15 @@ def test_history_interpolates_the_short_way_round_and_holds_its_ends():
     assert history.at(9.0).t == 10.0 and history.at(11.0).t == 10.02
     history.add(Attitude(13.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0)))
     assert len(history) == 1                           # older than 2 s: gone
+
+
+def test_a_late_frame_gets_the_range_reading_of_its_own_moment_never_a_blend():
+    ranges = History(2.0, nearest_reading)
+    for k, metres in enumerate([4.5, 4.5, 4.0, 4.0, 4.0]):     # the beam leaves the ground for the deck at 0.2 s
+        ranges.add(rangefinder_reading(k * 0.1, round(metres * 100), 1, 1000))
+    assert ranges.at(0.14).distance_m == 4.5 and ranges.at(0.16).distance_m == 4.0   # nearest, not 4.25
+    assert ranges.at(0.05).t == 0.0 or ranges.at(0.05).t == 0.1
+    assert ranges.latest.t == 0.4
 
 
 def test_rangefinder_below_minimum_reads_minimum_in_range_and_at_maximum_is_out_of_range():
@@ -380,8 +390,9 @@ def test_telemetry_at_pairs_the_attitude_nearest_the_frame_time(mock):
             assert link.telemetry_at(older_position.t).p_local == older_position.p_ned
             latest = link.attitude
             assert link.telemetry_at(latest.t + 1.0).roll == latest.roll          # no extrapolation
-            assert tel.range_m == link.rangefinder.distance_m
-            assert tel.range_age_s == pytest.approx(abs(older.t - link.rangefinder.t))
+            # The rangefinder reading of the frame's own moment (10 Hz: within half a period), not the latest.
+            assert tel.range_age_s <= 0.06
+            assert link.rangefinder.t - older.t > 0.4
         finally:
             link.close()
 
