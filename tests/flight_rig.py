@@ -82,12 +82,16 @@ class Relay(threading.Thread):
                     peers[client], peers[upstream] = upstream, client
                     self._pairs.append((client, upstream))
                     continue
+                if sock not in peers:
+                    continue                    # closed with its peer earlier in this batch of events
                 try:
                     data = sock.recv(1 << 20)
                 except OSError:
                     data = b""
                 if not data:
-                    for s in (sock, peers[sock]):
+                    other = peers.pop(sock)
+                    peers.pop(other, None)
+                    for s in (sock, other):
                         sel.unregister(s)
                         s.close()
                     continue

@@ -129,7 +129,7 @@ def test_autopilot_link_lost_stops_commanding_then_reconnects_and_resumes(rig):
     rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 6.0, "link declared lost")
     assert not rig.service.in_control
     rig.mavlink.resume()
-    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 20.0, "reconnected")
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "reconnected")
     rig.wait_state("TRACKING", 20.0)                    # resumed from the air: re-localized, tracking
     assert rig.world.contact is None and rig.autopilot.mode == Mode.GUIDED
     rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
