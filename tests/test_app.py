@@ -18,6 +18,8 @@ from sitl_mock.scenario import Scenario
 from sitl_mock.sensors import SensorConfig
 from tests.flight_rig import Rig
 
+# 200 mAh at 12 A: about 1 % every 0.6 s of flight.
+SMALL_BATTERY = Scenario(world=dataclasses.replace(Scenario().world, sensors=SensorConfig(battery_capacity_mah=200.0)))
 # Every test's flight starts the same way: signal takeoff, climb to 4 m over the deck, track it.
 TAKEOFF_TO_TRACKING_S = 20.0
 
@@ -188,15 +190,34 @@ def test_sigterm_in_flight_leaves_the_vehicle_holding_in_brake():
 
 
 def test_battery_low_with_the_deck_in_view_lands_on_it():
-    # 200 mAh at 12 A: about 1 % every 0.6 s of flight; 85 % comes during tracking.
-    scenario = Scenario(world=dataclasses.replace(Scenario().world, sensors=SensorConfig(battery_capacity_mah=200.0)))
-    rig = Rig(scenario, service_changes={"safety": {"battery_low_pct": 80.0}})
+    # 80 % comes during tracking.
+    rig = Rig(SMALL_BATTERY, service_changes={"safety": {"battery_low_pct": 80.0}})
     try:
         take_off(rig)
         rig.wait_state("LANDING", 15.0)
         rig.wait_for(lambda: not rig.autopilot.armed, 30.0, "touchdown and disarm")
         assert rig.world.touchdowns[-1].on_deck and rig.world.contact == "deck"
         assert rig.signal("takeoff").result == "DENIED"                     # not again on a low battery
+    finally:
+        rig.close()
+
+
+def test_battery_low_with_the_deck_out_of_view_holds_in_brake():
+    rig = Rig(SMALL_BATTERY, frame_relay=True)
+    try:
+        take_off(rig)
+        rig.frames.frozen()                                  # no frames: the deck is out of view
+        rig.wait_state("RELOCALIZING", 2.0)
+        frozen_at = rig.world.t
+        charge = rig.service.link.battery.remaining_pct
+        assert charge < 95.0
+        safety = dataclasses.replace(rig.config.service.safety, battery_low_pct=charge + 2.0)  # low from now on
+        rig.service.config = dataclasses.replace(rig.config, service=dataclasses.replace(rig.config.service,
+                                                                                         safety=safety))
+        rig.wait_for(lambda: rig.autopilot.mode == Mode.BRAKE, 1.5, "hold in BRAKE")
+        assert rig.service.battery_low and rig.service.suspended
+        assert rig.world.t - frozen_at < rig.config.service.safety.camera_hold_after_s   # the battery's hold
+        assert rig.world.contact is None
     finally:
         rig.close()
 
