@@ -96,7 +96,6 @@ class Service:
         self.handle_signals = handle_signals        # SIGINT/SIGTERM; only in the main thread
         self.connect = connect
         self.camera_config = dataclasses.replace(s.camera, source=camera_source)
-        self.mission_kind = mission
         cycle_config = config.cycles if cycles is None else dataclasses.replace(config.cycles, attempts=cycles)
         self.cycles = CycleMission(cycle_config) if mission == "cycles" else None
         self.flight_log = FlightLog(log_dir or Path(s.log.folder), s.log.max_bytes_per_flight,
@@ -121,7 +120,7 @@ class Service:
         self._last_seq: int | None = None
         self._flight_open = False
         self._streaming = False
-        self._touched_down = False        # the mission's own touchdown: its disarm requests go out
+        self._touched_down = False        # LANDED by the mission's own touchdown: its disarm requests go out
 
     # -- life cycle -------------------------------------------------------------------------------------
     async def run(self) -> int:
@@ -262,7 +261,7 @@ class Service:
             frame = await self.camera.next_frame(self._last_seq, FRAME_WAIT_S) if self.camera else None
             self._check_link(link)
             now = link.autopilot_time()
-            if self.suspended and not link.telemetry_at(now).armed:
+            if self.suspended and not self._armed(link):
                 self.suspended = False                  # landed and disarmed while not ours
                 self._restart_pipeline(State.LANDED)
                 self._end_flight()
@@ -273,7 +272,7 @@ class Service:
             if command is not None:
                 self._apply(link, command, frame)
             if self.cycles is not None and self.cycles.done and self.pipeline.state == State.LANDED \
-                    and not link.telemetry_at(now).armed:
+                    and not self._armed(link):
                 self._report_cycles()
                 return True
         return False
@@ -304,6 +303,7 @@ class Service:
         mission_signals = set(self.pending)
         if self.cycles is not None:
             mission_signals |= self._cycle_signals(link, t)
+        before = self.pipeline.state
         start = time.monotonic()
         command = self.pipeline.step(Observation(t, telemetry, frame.image if fresh else None,
                                                  signals=frozenset(mission_signals)))
@@ -315,6 +315,10 @@ class Service:
                 self.recorder.write(frame, telemetry)
         else:
             self.stats.steps_without_frame += 1
+        if command.state != before:
+            self._touched_down = before == State.LANDING and command.state == State.LANDED
+            if command.state == State.RELOCALIZING:
+                self.stats.relocalizations += 1
         if self.cycles is not None:
             self.cycles.observe(t, command.state)
         self._consume_signals(command)
@@ -354,10 +358,6 @@ class Service:
         elif self.in_control and mode != MODE_GUIDED:
             self._pilot_took_over(link)
             return
-        if any(event.endswith(": touchdown") for event in command.events):
-            self._touched_down = True
-        elif command.state != State.LANDED:
-            self._touched_down = False
         for request in command.requests:
             # On the ground the core asks to disarm whenever the vehicle is armed; only after its own
             # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
@@ -392,8 +392,6 @@ class Service:
     def _on_event(self, link: MavlinkLink, event: str, command: Command) -> None:
         log.info("t=%.2f %s", command.t, event)
         self._say("INFO", event.split(":")[0])
-        if "-> RELOCALIZING" in event:
-            self.stats.relocalizations += 1
         if event.startswith("platform lost"):
             self._say("WARNING", "platform lost: holding at the ceiling")
 
@@ -447,16 +445,18 @@ class Service:
 
     def _pilot_took_over(self, link: MavlinkLink) -> None:
         mode = link.vehicle.mode_name
-        self.in_control = False
+        self._release(hold=False)
         self.suspended = True
-        self._stop_streaming()
         self._say("WARNING", f"mode {mode}: pilot has control")
         log.warning("the autopilot left GUIDED (now %s): setpoints stopped; send takeoff to resume", mode)
 
     @staticmethod
     def _airborne(link: MavlinkLink) -> bool:
-        v = link.vehicle
-        return v is not None and v.armed and v.landed_state not in (0, LANDED_ON_GROUND)
+        return initial_state(link.telemetry_at(link.autopilot_time())) != State.LANDED
+
+    @staticmethod
+    def _armed(link: MavlinkLink) -> bool:
+        return link.vehicle is not None and link.vehicle.armed
 
     def _check_camera(self, now: float) -> None:
         if not self.in_control or self.camera is None:

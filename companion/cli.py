@@ -215,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
         return sub
 
     config_help = "configuration: a YAML path, or the name of one in config/ (default: %(default)s)"
+    source_help = "a device (0, /dev/video0), a video file, a folder of images, or a stream URL"
 
     run = command("run", "fly: connect to the autopilot and the camera and run the mission", _cmd_run)
     run.add_argument("--connect", metavar="URL",
@@ -252,8 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="seconds to wait for the autopilot, and then for the answer (default: %(default)s)")
 
     detect = command("detect", "run the deck detector on camera frames and write annotated PNGs", _cmd_detect)
-    detect.add_argument("--camera", required=True, metavar="SRC",
-                        help="a device (0, /dev/video0), a video file, a folder of images, or a stream URL")
+    detect.add_argument("--camera", required=True, metavar="SRC", help=source_help)
     detect.add_argument("--out", required=True, type=Path, metavar="DIR", help="folder for the annotated PNGs")
     detect.add_argument("--config", default=DEFAULT_CONFIG, metavar="FILE",
                         help="its detection thresholds are used; " + config_help)
@@ -261,8 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="at most this many frames (default: %(default)s)")
 
     calibrate = command("calibrate", "calibrate the camera from views of a chessboard (OpenCV)", _cmd_calibrate)
-    calibrate.add_argument("--camera", required=True, metavar="SRC",
-                           help="a device (0, /dev/video0), a video file, a folder of images, or a stream URL")
+    calibrate.add_argument("--camera", required=True, metavar="SRC", help=source_help)
     calibrate.add_argument("--board", required=True, type=_board, metavar="COLSxROWS",
                            help="inner corners of the chessboard, as OpenCV counts them (a board of 10x7 squares "
                                 "is 9x6)")

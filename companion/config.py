@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.config_loader import ConfigError, build, read_yaml
+from companion.config_loader import ConfigError, build, find_yaml, read_yaml
 from companion.control import ControlConfig
 from companion.cycle_mission import CycleConfig
 from companion.detection import DetectionConfig
@@ -53,13 +53,7 @@ def load_config(name_or_path: str) -> CompanionConfig:
 
 
 def _find(name_or_path: str) -> Path:
-    path = Path(name_or_path)
-    if not path.exists():
-        path = CONFIG_DIR / f"{name_or_path}.yaml"
-    if not path.exists():
-        known = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-        raise ConfigError(f"config {name_or_path!r}: no such file (known: {', '.join(known)})")
-    return path
+    return find_yaml(name_or_path, CONFIG_DIR, "config")
 
 
 def _read_with_bases(path: Path, seen: tuple[Path, ...]) -> dict:

@@ -82,6 +82,17 @@ def _coerce(hint: object, value: object, where: str):
     return value
 
 
+def find_yaml(name_or_path: str, folder: Path, what: str) -> Path:
+    """A YAML file by path, or by name of a file in folder; ConfigError listing the known names if neither."""
+    path = Path(name_or_path)
+    if not path.exists():
+        path = folder / f"{name_or_path}.yaml"
+    if not path.exists():
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"{what} {name_or_path!r}: no such file (known {what}s: {', '.join(known)})")
+    return path
+
+
 def read_yaml(path: Path) -> dict:
     """A YAML file as a mapping; a missing or malformed file is a ConfigError naming it."""
     try:

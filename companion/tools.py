@@ -8,18 +8,16 @@ these tools only need pixels, in order.
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from companion.camera import GSTREAMER, CameraError, parse_camera_source
 from companion.detection import Detection
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-_DEVICE = re.compile(r"\d+|/dev/video\d+")
-_URL = re.compile(r"[a-z][a-z0-9+.-]*://.+", re.IGNORECASE)
 SOURCE_FORMS = "a device (0, /dev/video0), a video file, a folder of images, or a stream URL (rtsp://...)"
 
 _QUAD_BGR = (0, 255, 0)
@@ -54,18 +52,14 @@ class FrameSource:
             if not self._images:
                 raise ToolError(f"camera {text!r}: no {'/'.join(IMAGE_SUFFIXES)} images in this folder")
             return
-        if _DEVICE.fullmatch(text):
-            target: str | int = int(text) if text.isdigit() else text
-        elif _URL.fullmatch(text):
-            target = text
-        elif path.is_file():
-            if path.suffix.lower() in IMAGE_SUFFIXES:
-                self._images = [path]
-                return
-            target = text
-        else:
-            raise ToolError(f"camera {text!r}: no such file or device; expected {SOURCE_FORMS}")
-        self._capture = cv2.VideoCapture(target)
+        if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+            self._images = [path]
+            return
+        try:
+            spec = parse_camera_source(text)        # the flight program's rules for the other forms
+        except CameraError as exc:
+            raise ToolError(str(exc)) from None
+        self._capture = cv2.VideoCapture(spec.target, cv2.CAP_GSTREAMER if spec.kind == GSTREAMER else cv2.CAP_ANY)
         if not self._capture.isOpened():
             raise ToolError(f"camera {text!r}: OpenCV cannot open it")
 

@@ -103,8 +103,7 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     mission = None
     try:
         proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        reader = threading.Thread(target=_relay, args=(proc, echo), daemon=True)
-        reader.start()
+        reader = _Relay(proc, echo)
         try:
             code = proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -112,7 +111,7 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
             code = proc.wait(10)
             echo(f"sitl-mock demo: the companion did not finish within {timeout_s:g} s")
         reader.join(2.0)
-        mission = getattr(proc, "mission_line", None)
+        mission = reader.mission
     finally:
         runner.stop()
         if own_dir is not None:
@@ -131,14 +130,20 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     return ok, summary
 
 
-def _relay(proc: subprocess.Popen, echo) -> None:
-    """The companion's output, indented, and its mission line kept."""
-    for line in proc.stdout:
-        line = line.rstrip()
-        match = _MISSION_LINE.search(line)
-        if match:
-            proc.mission_line = match
-        echo("  | " + line)
+class _Relay(threading.Thread):
+    """The companion's output, echoed indented; its mission line kept."""
+
+    def __init__(self, proc: subprocess.Popen, echo):
+        super().__init__(daemon=True)
+        self.proc, self.echo = proc, echo
+        self.mission: re.Match | None = None
+        self.start()
+
+    def run(self) -> None:
+        for line in self.proc.stdout:
+            line = line.rstrip()
+            self.mission = _MISSION_LINE.search(line) or self.mission
+            self.echo("  | " + line)
 
 
 def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, config: str = "sim") -> int:

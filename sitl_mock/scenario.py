@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.config_loader import ConfigError, build, read_yaml
+from companion.config_loader import ConfigError, build, find_yaml, read_yaml
 from sitl_mock.autopilot import AutopilotConfig
 from sitl_mock.camera import CameraConfig
 from sitl_mock.world import WorldConfig
@@ -34,10 +34,4 @@ def load_scenario(name_or_path: str | None = None) -> Scenario:
     """A scenario by file path, or by name of a file in config/scenarios/; None gives the defaults."""
     if name_or_path is None:
         return Scenario()
-    path = Path(name_or_path)
-    if not path.exists():
-        path = CONFIG_DIR / "scenarios" / f"{name_or_path}.yaml"
-    if not path.exists():
-        known = sorted(p.stem for p in (CONFIG_DIR / "scenarios").glob("*.yaml"))
-        raise ScenarioError(f"scenario {name_or_path!r}: no such file (known scenarios: {', '.join(known)})")
-    return scenario_from_dict(read_yaml(path))
+    return scenario_from_dict(read_yaml(find_yaml(name_or_path, CONFIG_DIR / "scenarios", "scenario")))
