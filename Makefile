@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
-	$(BIN)/python -m sitl_mock.bench
+	$(BIN)/python -m sitl_mock.lab.bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from companion.config_loader import ConfigError
-from companion.geometry import CameraModel
+from companion.core.geometry import CameraModel
 
 MIN_VIEWS = 6                   # a few more than the minimum of Zhang's method, for a usable distortion estimate
 MIN_MOVE_FRAC = 0.02            # a kept view's corners move this much (of the image diagonal) from every other

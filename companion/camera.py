@@ -37,7 +37,6 @@ import logging
 import math
 import re
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -47,10 +46,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from companion import frame_protocol
+
 log = logging.getLogger(__name__)
 
-DEFAULT_SOURCE = "sim:127.0.0.1:5600"
-_DEFAULT_SIM_HOST, _DEFAULT_SIM_PORT = "127.0.0.1", 5600
+DEFAULT_SOURCE = f"sim:{frame_protocol.DEFAULT_HOST}:{frame_protocol.DEFAULT_PORT}"
 
 # CameraSpec.kind
 SIM, DEVICE, FILE, URL, GSTREAMER = "sim", "device", "file", "url", "gstreamer"
@@ -70,8 +70,6 @@ _CONNECT_TIMEOUT_S = 2.0        # one TCP connect attempt to the simulator (wall
 # process; the simulator drops frames for a reader that falls behind, which keeps what we get fresh.
 _STREAM_LIMIT_BYTES = 1 << 20
 
-_HEADER = struct.Struct("<4sHHIQHHBBI")
-_MAGIC, _VERSION, _ENCODING_RAW = b"MPLF", 1, 0
 _MAX_PAYLOAD_BYTES = 64 << 20   # a 4K BGR frame is 25 MB: a larger payload_len is a corrupt header
 _SEQ_MOD = 1 << 32
 
@@ -146,7 +144,7 @@ def parse_camera_source(text: str = DEFAULT_SOURCE) -> CameraSpec:
     prefix, colon, rest = stripped.partition(":")
     scheme = prefix.lower()
     if scheme == SIM and not colon:
-        return CameraSpec(SIM, host=_DEFAULT_SIM_HOST, port=_DEFAULT_SIM_PORT)
+        return CameraSpec(SIM, host=frame_protocol.DEFAULT_HOST, port=frame_protocol.DEFAULT_PORT)
     if scheme == SIM:
         host, _, port = rest.rpartition(":")
         if not host or any(c.isspace() or c == ":" for c in host):
@@ -185,36 +183,20 @@ def parse_camera_source(text: str = DEFAULT_SOURCE) -> CameraSpec:
 
 
 # -- the simulator's frame stream ---------------------------------------------------------------------
-@dataclass(frozen=True)
-class _StreamHeader:
-    header_len: int
-    seq: int
-    t_sim_us: int
-    width: int
-    height: int
-    channels: int
-    encoding: int
-    payload_len: int
-
-
-def _decode_header(data: bytes) -> _StreamHeader:
+def _decode_header(data: bytes) -> frame_protocol.FrameHeader:
     """The version-1 fields; CameraError when the bytes are not a frame header (out of sync)."""
-    magic, version, header_len, seq, t_sim_us, width, height, channels, encoding, payload_len = \
-        _HEADER.unpack(data)
-    if magic != _MAGIC:
-        raise CameraError(f"bad magic {magic!r}: not a frame stream, or out of sync")
-    if version != _VERSION:
-        raise CameraError(f"unsupported frame stream version {version}")
-    if header_len < _HEADER.size:
-        raise CameraError(f"header_len {header_len} is shorter than the {_HEADER.size} version-1 bytes")
-    if payload_len > _MAX_PAYLOAD_BYTES:
-        raise CameraError(f"payload_len {payload_len} is implausible: corrupt header")
-    return _StreamHeader(header_len, seq, t_sim_us, width, height, channels, encoding, payload_len)
+    try:
+        h = frame_protocol.decode_header(data)
+    except frame_protocol.FrameStreamError as exc:
+        raise CameraError(str(exc)) from None
+    if h.payload_len > _MAX_PAYLOAD_BYTES:
+        raise CameraError(f"payload_len {h.payload_len} is implausible: corrupt header")
+    return h
 
 
-def _unusable(h: _StreamHeader) -> str | None:
+def _unusable(h: frame_protocol.FrameHeader) -> str | None:
     """Why a well-framed frame cannot be shown (the stream stays in sync: its payload is skipped)."""
-    if h.encoding != _ENCODING_RAW:
+    if h.encoding != frame_protocol.ENCODING_RAW_U8:
         return f"frame {h.seq}: unsupported encoding {h.encoding}"
     if h.channels not in (1, 3):
         return f"frame {h.seq}: {h.channels} channels, expected 3 (BGR) or 1 (grey)"
@@ -406,8 +388,8 @@ class CameraReader:
         """Frames until the stream fails (an exception: EOF, a socket error, or bytes out of sync)."""
         prev_seq = None
         while True:
-            h = _decode_header(await reader.readexactly(_HEADER.size))
-            await reader.readexactly(h.header_len - _HEADER.size)
+            h = _decode_header(await reader.readexactly(frame_protocol.HEADER_LEN))
+            await reader.readexactly(h.header_len - frame_protocol.HEADER_LEN)
             payload = await reader.readexactly(h.payload_len)
             problem = _unusable(h)
             if problem is not None:

@@ -24,12 +24,10 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from companion.config_loader import ConfigError
+from companion.frame_protocol import DEFAULT_HOST, DEFAULT_PORT
+from companion.mavlink.connection import DEFAULT_COMPONENT, DEFAULT_CONNECTION
 
-# Mirrors of link.DEFAULT_CONNECTION and link.DEFAULT_COMPONENT (tests keep them equal), so that
-# building the parser does not import pymavlink.
-DEFAULT_CONNECT = "tcp:127.0.0.1:5760"
-DEFAULT_COMPANION_COMPONENT = 191
-DEFAULT_CAMERA = "sim:127.0.0.1:5600"
+DEFAULT_CAMERA = f"sim:{DEFAULT_HOST}:{DEFAULT_PORT}"     # camera.DEFAULT_SOURCE, without loading OpenCV
 DEFAULT_CONFIG = "default"
 MISSIONS = ("wait", "cycles")
 SIGNAL_NAMES = ("takeoff", "land", "abort")
@@ -91,7 +89,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         _error(args, "--cycles needs --mission cycles")
         return EXIT_USAGE
     from companion.app import run_service
-    from companion.link import LinkError
+    from companion.mavlink.connection import LinkError
 
     try:
         return run_service(args)
@@ -107,7 +105,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_signal(args: argparse.Namespace) -> int:
-    from companion.link import LinkError, parse_connection
+    from companion.mavlink.connection import LinkError, parse_connection
     from companion.signal import send_signal
 
     try:
@@ -127,7 +125,7 @@ def _cmd_signal(args: argparse.Namespace) -> int:
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     from companion.config import load_config
-    from companion.detection import PlatformDetector
+    from companion.core.detection import PlatformDetector
     from companion.tools import FrameSource, ToolError, annotate, describe, prepare_folder, quiet_opencv, write_png
 
     detector = PlatformDetector(load_config(args.config).detection)
@@ -220,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = command("run", "fly: connect to the autopilot and the camera and run the mission", _cmd_run)
     run.add_argument("--connect", metavar="URL",
                      help="the autopilot: tcp:HOST:PORT, udpin:HOST:PORT, udpout:HOST:PORT or DEVICE[,BAUD] "
-                          f"(default: the config's service.link.connect, {DEFAULT_CONNECT}, the simulator)")
+                          f"(default: the config's service.link.connect, {DEFAULT_CONNECTION}, the simulator)")
     run.add_argument("--camera", metavar="SRC",
                      help="the downward camera (default: the config's service.camera.source, "
                           f"{DEFAULT_CAMERA}, the simulator's frame stream)")
@@ -242,12 +240,12 @@ def build_parser() -> argparse.ArgumentParser:
                      _cmd_signal)
     signal.add_argument("signal", choices=SIGNAL_NAMES, help="takeoff (NAV_TAKEOFF), land (NAV_LAND) or "
                                                              "abort (DO_GO_AROUND)")
-    signal.add_argument("--connect", default=DEFAULT_CONNECT, metavar="URL",
+    signal.add_argument("--connect", default=DEFAULT_CONNECTION, metavar="URL",
                         help="a MAVLink port that reaches the companion, like a ground station's (default: "
                              "%(default)s)")
     signal.add_argument("--target-system", type=_mavlink_id, metavar="N",
                         help="the companion's system id (default: the autopilot's, which the companion uses)")
-    signal.add_argument("--target-component", type=_mavlink_id, default=DEFAULT_COMPANION_COMPONENT, metavar="N",
+    signal.add_argument("--target-component", type=_mavlink_id, default=DEFAULT_COMPONENT, metavar="N",
                         help="the companion's component id (default: %(default)s)")
     signal.add_argument("--timeout", type=_positive_float, default=5.0, metavar="S",
                         help="seconds to wait for the autopilot, and then for the answer (default: %(default)s)")

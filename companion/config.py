@@ -1,4 +1,4 @@
-"""The companion's configuration: one typed object for the whole core.
+"""The companion's configuration: the core's (`companion.core.config`) plus the flight service's, from YAML.
 
 `config/default.yaml` is the project's best, `config/paper.yaml` reproduces
 the paper as written. The shell loads one of them once (`load_config`) and
@@ -10,33 +10,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config_loader import ConfigError, build, find_yaml, read_yaml
-from companion.control import ControlConfig
-from companion.cycle_mission import CycleConfig
-from companion.detection import DetectionConfig
-from companion.geometry import CameraModel
-from companion.height import HeightConfig
-from companion.measurement import MeasurementConfig
-from companion.mission import MissionConfig
-from companion.prediction import PredictionConfig
+from companion.core.config import CoreConfig
 from companion.service_config import ServiceConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 
 
 @dataclass(frozen=True)
-class CompanionConfig:
-    """Everything the core needs; `config/default.yaml` and `config/paper.yaml` set it."""
+class CompanionConfig(CoreConfig):
+    """The core's settings and the service's (`service:`: link, camera, safety, logs)."""
 
-    platform_size_m: float = 1.0
-    camera: CameraModel = field(default_factory=CameraModel)
-    detection: DetectionConfig = field(default_factory=DetectionConfig)
-    height: HeightConfig = field(default_factory=HeightConfig)
-    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
-    prediction: PredictionConfig = field(default_factory=PredictionConfig)
-    control: ControlConfig = field(default_factory=ControlConfig)
-    mission: MissionConfig = field(default_factory=MissionConfig)
-    cycles: CycleConfig = field(default_factory=CycleConfig)
-    service: ServiceConfig = field(default_factory=ServiceConfig)   # the shell's: link, camera, safety, logs
+    service: ServiceConfig = field(default_factory=ServiceConfig)
 
 
 def config_from_dict(data: dict, where: str = "config") -> CompanionConfig:

@@ -25,11 +25,11 @@ Columns (SI units; frames as DESIGN.md "Conventions"):
     detected, confidence     1/0, and the detector's confidence 0..1
     height_m, height_source  height above the deck and where it came from (deck, ground, altitude)
     cmd_v_fwd, _right, _down the velocity command, level frame, m/s
-    requests, events         ;-separated (a request as kind=value)
+    requests, events         ;-separated (a request as kind=value, e.g. set_mode=GUIDED)
     uav_n, uav_e, uav_d      LOCAL_POSITION_NED, m
     roll, pitch, yaw         rad
     range_m                  the rangefinder reading
-    landed_state, armed, mode  MAV_LANDED_STATE, 1/0, ArduCopter custom_mode
+    landed_state, armed, mode  MAV_LANDED_STATE, 1/0, ArduCopter mode name
 
 Recording (`Recorder`, read back by `read_recording`): a folder with
 ``frames/NNNNNNNN.png`` and ``recording.jsonl``, one JSON object a line:
@@ -59,7 +59,7 @@ from pathlib import Path
 import cv2
 
 from companion.camera import Frame
-from companion.pipeline import Command, Telemetry
+from companion.core.pipeline import Command, Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -89,9 +89,9 @@ def _row(command: Command, telemetry: Telemetry) -> list[str]:
         _num(c.t), c.state.value, *_nums(c.error_level, 2), *_nums(e.target_world if e else None, 2),
         *_nums(m.p_level if m else None, 3), "1" if d else "0", _num(d.confidence if d else None),
         _num(h.height_m if h else None), h.source if h else "", *_nums(c.v_level, 3),
-        ";".join(r.kind if r.value is None else f"{r.kind}={r.value}" for r in c.requests), ";".join(c.events),
+        ";".join(str(r) for r in c.requests), ";".join(str(e) for e in c.events),
         *_nums(tel.p_local, 3), _num(tel.roll), _num(tel.pitch), _num(tel.yaw), _num(tel.range_m),
-        str(tel.landed_state), "1" if tel.armed else "0", str(tel.mode),
+        str(tel.landed_state), "1" if tel.armed else "0", tel.mode,
     ]
 
 
@@ -289,9 +289,10 @@ def _telemetry_from_json(data: dict) -> Telemetry:
     for key in ("roll", "pitch", "yaw", "range_age_s", "range_m", "alt_above_home_m"):
         if values.get(key) is not None:
             values[key] = float(values[key])
-    for key in ("mode", "landed_state"):
-        if key in values:
-            values[key] = int(values[key])
+    if "landed_state" in values:
+        values["landed_state"] = int(values["landed_state"])
+    if "mode" in values:
+        values["mode"] = str(values["mode"])
     if "armed" in values:
         values["armed"] = bool(values["armed"])
     return Telemetry(**values)

@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import itertools
 import logging
-import re
 import sys
 from collections import Counter
 from dataclasses import dataclass
@@ -34,13 +33,13 @@ from pathlib import Path
 
 from companion.config import CompanionConfig, load_config
 from companion.flight_log import FlightLog, RecordingError, read_recording
-from companion.mission import AutopilotRequest, State
-from companion.pipeline import Command, Observation, Pipeline, initial_state
+from companion.core.mission import State, Transition
+from companion.core.requests import AutopilotRequest
+from companion.core.pipeline import Command, Observation, Pipeline, initial_state
 from companion.tools import quiet_opencv
 
 EXIT_FAILED = 1         # companion.cli's: the operation failed
 REPLAY_DIR = "replay"   # the flight log's default folder, inside the recording
-_TRANSITION = re.compile(r"(\w+) -> (\w+): (.*)")     # companion.mission's event for a state change
 
 
 class ReplayError(Exception):
@@ -116,12 +115,8 @@ def replay_recording(folder: str | Path, config: CompanionConfig, flight_log: Fl
 
 
 def _changes(t: float, before: State, command: Command) -> list[StateChange]:
-    """The transitions of one step, from the mission's events ("A -> B: why"); a step may make more than one."""
-    found = []
-    for event in command.events:
-        match = _TRANSITION.fullmatch(event)
-        if match and match[1] in State.__members__ and match[2] in State.__members__:
-            found.append(StateChange(t, State[match[1]], State[match[2]], match[3]))
+    """The transitions of one step (a step may make more than one), stamped with the step's time."""
+    found = [StateChange(t, e.before, e.after, e.why) for e in command.events if isinstance(e, Transition)]
     if not found and command.state != before:
         found.append(StateChange(t, before, command.state, ""))
     return found

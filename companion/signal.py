@@ -7,7 +7,7 @@ router), which passes it on, and waits for the companion's COMMAND_ACK.
 """
 from __future__ import annotations
 
-from companion.link import DEFAULT_COMPONENT, OPERATOR_COMMANDS, CommandResult, MavlinkLink
+from companion.mavlink.link import DEFAULT_COMPONENT, OPERATOR_COMMANDS, CommandResult, MavlinkLink
 
 SIGNALS = {name: command for command, name in OPERATOR_COMMANDS.items()}
 

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from companion.camera import GSTREAMER, CameraError, parse_camera_source
-from companion.detection import Detection
+from companion.core.detection import Detection
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 SOURCE_FORMS = "a device (0, /dev/video0), a video file, a folder of images, or a stream URL (rtsp://...)"

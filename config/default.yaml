@@ -8,7 +8,7 @@ camera:                         # tum_simulator's AR.Drone bottom camera
   height: 480
   hfov_deg: 100.0
   mount_body_m: [0.15, 0.0, 0.0]
-detection:                      # section 3.2, measured in sitl_mock.bench_detection
+detection:                      # section 3.2, measured in sitl_mock.lab.bench_detection
   method: contours              # (differs) contours + approxPolyDP, as the authors' published code; 25 % faster than Hough
   centroid: diagonals           # (differs) the diagonals' crossing: the true image of the deck centre under perspective
   split_shaded_sides: true      # (differs) drop the darker box sides joined to the top in oblique views

@@ -11,10 +11,11 @@ import dataclasses
 import logging
 import sys
 
-from sitl_mock.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
-from sitl_mock.runner import DEFAULT_FRAME_PORT, Runner
-from sitl_mock.scenario import Scenario, ScenarioError, load_scenario
-from sitl_mock.ugv import TRAJECTORIES
+from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
+from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
+from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.ugv import TRAJECTORIES
 
 PROG = "sitl-mock"
 
@@ -146,7 +147,7 @@ def _positive_int(text: str) -> int:
 
 
 def add_campaign_parser(commands) -> None:
-    from sitl_mock.campaign import SCENARIOS
+    from sitl_mock.lab.campaign import SCENARIOS
 
     campaign = commands.add_parser("campaign", help="fly one of the paper's simulated experiments in lockstep")
     campaign.add_argument("--scenario", choices=SCENARIOS, required=True,
@@ -183,7 +184,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from sitl_mock import campaign
+    from sitl_mock.lab import campaign
 
     if args.plot and campaign.matplotlib_pyplot() is None:
         print(f"{PROG}: error: --plot needs matplotlib: pip install matplotlib", file=sys.stderr)
@@ -237,7 +238,7 @@ def _json_safe(value):
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from sitl_mock.demo import main as demo_main
+    from sitl_mock.lab.demo import main as demo_main
 
     return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config)
 

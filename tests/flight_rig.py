@@ -21,10 +21,11 @@ from pathlib import Path
 
 from companion.app import Service
 from companion.config import load_config
-from companion.link import LinkError, MavlinkLink
+from companion.mavlink.connection import LinkError
+from companion.mavlink.link import MavlinkLink
 from companion.signal import send_signal
-from sitl_mock.runner import Runner
-from sitl_mock.scenario import Scenario
+from sitl_mock.wire.runner import Runner
+from sitl_mock.sim.scenario import Scenario
 
 SPEEDUP = 2.0
 # Mock, service and relays share this process and its two cores with the test: the camera at 30 Hz
@@ -202,13 +203,13 @@ class Rig:
         wall_end = time.monotonic() + 3 * sim_timeout_s / self.runner.speedup + 10.0
         while not condition():
             if self.world.t > t_end or time.monotonic() > wall_end:
-                state = self.service.pipeline.state.value if self.service is not None else "-"
+                state = self.service.supervisor.pipeline.state.value if self.service is not None else "-"
                 raise AssertionError(f"{what}: not within {sim_timeout_s:g} s of sim time "
                                      f"(state {state}, mode {self.autopilot.mode.name})")
             time.sleep(0.01)
 
     def wait_state(self, state: str, sim_timeout_s: float) -> None:
-        self.wait_for(lambda: self.service.pipeline.state.value == state, sim_timeout_s, f"state {state}")
+        self.wait_for(lambda: self.service.supervisor.pipeline.state.value == state, sim_timeout_s, f"state {state}")
 
     def close(self) -> None:
         if self._thread is not None and self._thread.is_alive():

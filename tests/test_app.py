@@ -8,14 +8,15 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
 from companion.config import load_config
 from companion.config_loader import ConfigError
-from sitl_mock.autopilot import Mode
-from sitl_mock.scenario import Scenario
-from sitl_mock.sensors import SensorConfig
+from sitl_mock.sim.autopilot import Mode
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.sensors import SensorConfig
 from tests.flight_rig import Rig
 
 # 200 mAh at 12 A: about 1 % every 0.6 s of flight.
@@ -33,7 +34,7 @@ def rig():
 
 def take_off(rig: Rig) -> None:
     rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
-    rig.wait_for(lambda: rig.service.preflight(rig.service.link, rig.service.link.autopilot_time()) == [],
+    rig.wait_for(lambda: rig.service.preflight() == [],
                  10.0, "preflight checks pass")
     result = rig.signal("takeoff")
     assert result.result == "ACCEPTED"
@@ -48,14 +49,14 @@ def test_signals_fly_a_full_cycle_onto_the_moving_deck(rig):
     assert rig.signal("land").result == "TEMPORARILY_REJECTED"          # not flying yet
     take_off(rig)
     assert rig.autopilot.mode == Mode.GUIDED and rig.world.contact is None
-    rig.wait_for(lambda: rig.service.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
+    rig.wait_for(lambda: rig.service.supervisor.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
     assert rig.signal("land").result == "ACCEPTED"
     rig.wait_state("LANDING", 2.0)
     rig.wait_for(lambda: not rig.autopilot.armed, 30.0, "touchdown and disarm")
     touchdown = rig.world.touchdowns[-1]
     assert touchdown.on_deck and not touchdown.crashed
     assert rig.world.contact == "deck"                  # disarmed on the deck, which carries it on
-    assert rig.service.pipeline.state.value == "LANDED"
+    assert rig.service.supervisor.pipeline.state.value == "LANDED"
 
 
 def test_a_vehicle_armed_by_hand_on_the_deck_stays_armed(rig):
@@ -87,9 +88,9 @@ def test_a_ground_station_sees_the_state_changes_and_the_tracking_error(rig):
 
 def test_abort_during_landing_climbs_back_and_tracks(rig):
     take_off(rig)
-    rig.wait_for(lambda: rig.service.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
+    rig.wait_for(lambda: rig.service.supervisor.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
     rig.signal("land")
-    rig.wait_for(lambda: rig.service.pipeline.state.value == "LANDING" and rig.world.truth.p_world[2] > -3.5,
+    rig.wait_for(lambda: rig.service.supervisor.pipeline.state.value == "LANDING" and rig.world.truth.p_world[2] > -3.5,
                  15.0, "descending")
     assert rig.signal("abort").result == "ACCEPTED"
     rig.wait_state("TRACKING", 2.0)
@@ -104,7 +105,7 @@ def test_takeoff_is_denied_with_a_reason_when_the_camera_delivers_nothing():
                  and rig.service.camera.frozen_for_s(rig.service.link.autopilot_time()) > 1.0, 5.0, "camera silent")
     try:
         assert rig.signal("takeoff").result == "DENIED"
-        assert not rig.autopilot.armed and rig.service.pipeline.state.value == "LANDED"
+        assert not rig.autopilot.armed and rig.service.supervisor.pipeline.state.value == "LANDED"
     finally:
         rig.close()
 
@@ -113,14 +114,14 @@ def test_pilot_taking_over_stops_the_setpoints_at_once_and_takeoff_resumes(rig):
     take_off(rig)
     assert rig.gcs_set_mode("LOITER").accepted                              # the pilot's ground station
     # The mode comes in the autopilot's 1 Hz HEARTBEAT; in between ArduCopter ignores setpoints outside GUIDED.
-    rig.wait_for(lambda: rig.service.suspended, 1.5, "the service notices")
+    rig.wait_for(lambda: rig.service.supervisor.suspended, 1.5, "the service notices")
     ignored = rig.autopilot.ignored_setpoints                                # setpoints outside GUIDED
     t0 = rig.world.t
     rig.wait_for(lambda: rig.world.t > t0 + 2.0, 5.0, "2 s in LOITER")
     assert rig.autopilot.ignored_setpoints == ignored                        # not one setpoint more
     assert rig.autopilot.mode == Mode.LOITER                                 # the pilot's mode is left alone
     assert rig.signal("takeoff").result == "ACCEPTED"
-    rig.wait_for(lambda: rig.autopilot.mode == Mode.GUIDED and rig.service.in_control, 3.0, "GUIDED again, ours")
+    rig.wait_for(lambda: rig.autopilot.mode == Mode.GUIDED and rig.service.supervisor.in_control, 3.0, "GUIDED again, ours")
     rig.wait_state("TRACKING", 15.0)
     rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
 
@@ -129,7 +130,7 @@ def test_autopilot_link_lost_stops_commanding_then_reconnects_and_resumes(rig):
     take_off(rig)
     rig.mavlink.silent()
     rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 6.0, "link declared lost")
-    assert not rig.service.in_control
+    assert not rig.service.supervisor.in_control
     rig.mavlink.resume()
     rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "reconnected")
     rig.wait_state("TRACKING", 20.0)                    # resumed from the air: re-localized, tracking
@@ -144,7 +145,7 @@ def test_camera_frozen_relocalizes_then_holds_in_brake_and_reports():
         rig.frames.frozen()
         rig.wait_state("RELOCALIZING", 2.0)
         rig.wait_for(lambda: rig.autopilot.mode == Mode.BRAKE, 6.0, "hold in BRAKE")
-        assert rig.service.suspended and not rig.service.in_control
+        assert rig.service.supervisor.suspended and not rig.service.supervisor.in_control
         assert rig.world.contact is None                # holding in the air, not flying home (RTL)
     finally:
         rig.close()
@@ -167,7 +168,7 @@ def test_restart_mid_flight_resumes_from_the_air_and_never_assumes_landed():
         proc.wait(5)
         rig.start_service()
         rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
-        rig.wait_for(lambda: rig.service.pipeline.state.value in ("RELOCALIZING", "TRACKING"), 3.0, "resumed")
+        rig.wait_for(lambda: rig.service.supervisor.pipeline.state.value in ("RELOCALIZING", "TRACKING"), 3.0, "resumed")
         rig.wait_state("TRACKING", 20.0)
         assert rig.world.contact is None and rig.autopilot.armed
         rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
@@ -212,10 +213,9 @@ def test_battery_low_with_the_deck_out_of_view_holds_in_brake():
         charge = rig.service.link.battery.remaining_pct
         assert charge < 95.0
         safety = dataclasses.replace(rig.config.service.safety, battery_low_pct=charge + 2.0)  # low from now on
-        rig.service.config = dataclasses.replace(rig.config, service=dataclasses.replace(rig.config.service,
-                                                                                         safety=safety))
+        rig.service.supervisor.safety = safety
         rig.wait_for(lambda: rig.autopilot.mode == Mode.BRAKE, 1.5, "hold in BRAKE")
-        assert rig.service.battery_low and rig.service.suspended
+        assert rig.service.supervisor.battery_acted and rig.service.supervisor.suspended
         assert rig.world.t - frozen_at < rig.config.service.safety.camera_hold_after_s   # the battery's hold
         assert rig.world.contact is None
     finally:
@@ -228,3 +228,42 @@ def test_rtl_is_not_a_hold_mode():
         from companion.config import config_from_dict
         config_from_dict({"service": {"safety": {"hold_mode": "RTL"}}})
     assert config.service.safety.hold_mode == "BRAKE"
+
+
+def test_slow_vision_does_not_hold_up_the_mavlink_reader_or_the_setpoint_stream(monkeypatch):
+    """Each detection made to cost 250 ms of CPU-bound Python (it keeps the GIL between switches, unlike a
+    sleep). With the step on the event loop, the reader and the stream would wait 250 ms at every frame."""
+    from companion.core.detection import PlatformDetector
+    from companion.mavlink.link import MavlinkLink
+
+    slow_s, detect = 0.25, PlatformDetector.detect
+
+    def slow_detect(self, *args, **kwargs):
+        end = time.perf_counter() + slow_s
+        while time.perf_counter() < end:
+            pass
+        return detect(self, *args, **kwargs)
+
+    sent, read = [], []
+    send, on_attitude = MavlinkLink._send_setpoint, MavlinkLink._on_attitude
+    monkeypatch.setattr(PlatformDetector, "detect", slow_detect)
+    monkeypatch.setattr(MavlinkLink, "_send_setpoint", lambda self, v: (sent.append(time.monotonic()), send(self, v)))
+    monkeypatch.setattr(MavlinkLink, "_on_attitude",
+                        lambda self, msg, mono: (read.append(time.monotonic()), on_attitude(self, msg, mono)))
+    rig = Rig(speedup=1.0)
+    try:
+        rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+        rig.wait_for(lambda: rig.service.preflight() == [], 10.0, "preflight checks pass")
+        assert rig.signal("takeoff").result == "ACCEPTED"
+        rig.wait_for(lambda: rig.service.supervisor.in_control and len(sent) > 0, 15.0, "streaming setpoints")
+        t0 = time.monotonic()
+        time.sleep(3.0)
+        window = lambda times: [t for t in times if t >= t0]
+        setpoint_gaps, attitude_gaps = np.diff(window(sent)), np.diff(window(read))
+        steps = list(rig.service.stats.step_wall_s)[-5:]
+        assert min(steps) >= slow_s                                   # the steps really are slow
+        # 20 Hz stream (50 ms) and 50 Hz ATTITUDE (20 ms): a gap of a whole step would be 250 ms.
+        assert setpoint_gaps.max() < 0.15, setpoint_gaps.max()
+        assert attitude_gaps.max() < 0.15, attitude_gaps.max()
+    finally:
+        rig.close()

@@ -4,12 +4,12 @@ import math
 import numpy as np
 import pytest
 
-from sitl_mock.autopilot import (
+from sitl_mock.sim.autopilot import (
     Arm, Autopilot, Disarm, Frame, Land, LandedState, MavResult, Mode,
     PositionTarget, SetMode, Takeoff,
 )
-from sitl_mock.ugv import UgvConfig
-from sitl_mock.world import World, WorldConfig
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.world import World, WorldConfig
 
 DT = 1 / 120
 VEL_ONLY = 0b0000_1101_1100_0111        # ignore position, acceleration, yaw, yaw rate

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from sitl_mock.camera import CameraConfig, DownwardCamera, GroundDistractor
-from sitl_mock.platform import PlatformConfig, PlatformPose
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera, GroundDistractor
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 W, H = 640, 480
 F_PX = 320.0 / math.tan(math.radians(50.0))  # (width / 2) / tan(hfov / 2)

@@ -10,7 +10,7 @@ from companion.camera import (
     DEVICE, FILE, GSTREAMER, SIM, T_ARRIVAL, T_SIM, URL, CameraError, CameraReader, CameraSourceConfig,
     parse_camera_source,
 )
-from sitl_mock.frame_stream import FrameServer
+from sitl_mock.wire.frame_stream import FrameServer
 
 
 def run(coro):

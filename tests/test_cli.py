@@ -9,6 +9,8 @@ chessboard views made by warping a drawn board with known intrinsics.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import re
 import threading
 from pathlib import Path
@@ -17,16 +19,15 @@ import cv2
 import numpy as np
 import pytest
 
-import companion.link as link
-from companion import cli
 from companion.calibration import load_calibration
 from companion.cli import main
+from companion.mavlink.connection import DEFAULT_COMPONENT
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from sitl_mock.camera import CameraConfig, DownwardCamera
-from sitl_mock.platform import PlatformPose
-from sitl_mock.runner import Runner
-from sitl_mock.scenario import Scenario
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.platform import PlatformPose
+from sitl_mock.wire.runner import Runner
+from sitl_mock.sim.scenario import Scenario
 
 SUBCOMMANDS = ("run", "replay", "signal", "detect", "calibrate", "check-config")
 
@@ -57,9 +58,12 @@ def test_version_and_every_subcommands_help(capsys):
         assert code == 0 and out.startswith(f"usage: companion {name}") and not err
 
 
-def test_the_parsers_defaults_mirror_the_links():
-    assert cli.DEFAULT_CONNECT == link.DEFAULT_CONNECTION
-    assert cli.DEFAULT_COMPANION_COMPONENT == link.DEFAULT_COMPONENT
+def test_the_command_line_parses_without_loading_pymavlink_and_its_component_is_the_onboard_computers():
+    probe = ("import sys, companion.cli as c; c.build_parser().parse_args(['run']); "
+             "print(any(m.startswith('pymavlink') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+    assert DEFAULT_COMPONENT == mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from companion.control import ControlConfig, HeightAdaptivePI, hold_height_vz, landing_vz
+from companion.core.control import ControlConfig, HeightAdaptivePI, hold_height_vz, landing_vz
 
 PAPER = ControlConfig()
 

@@ -1,5 +1,5 @@
 """`make demo` end to end: the mock and `companion run` as two processes over MAVLink, judged by the mock."""
-from sitl_mock.demo import run_demo
+from sitl_mock.lab.demo import run_demo
 
 
 def test_one_cycle_over_the_wire_lands_on_the_moving_platform():

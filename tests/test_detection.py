@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from companion.config import ConfigError, build
-from companion.detection import CENTROIDS, METHODS, DetectionConfig, PlatformDetector
-from sitl_mock.camera import CameraConfig, DownwardCamera, GroundDistractor
-from sitl_mock.platform import PlatformConfig, PlatformPose
+from companion.core.detection import CENTROIDS, METHODS, DetectionConfig, PlatformDetector
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera, GroundDistractor
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 DECK = PlatformPose(north=10.0, east=-4.0, yaw=0.4)
 NO_DECK = PlatformPose(north=900.0, east=900.0, yaw=0.0)

@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 
 from companion.camera import T_SIM, Frame
-from companion.detection import Detection
+from companion.core.detection import Detection
 from companion.flight_log import (
     COLUMNS, INDEX_NAME, FlightLog, Recorder, RecordingError, read_recording,
 )
-from companion.height import HeightEstimate
-from companion.measurement import Measurement
-from companion.mission import AutopilotRequest, State
-from companion.pipeline import Command, Telemetry
-from companion.prediction import PlatformEstimate
+from companion.core.height import HeightEstimate
+from companion.core.measurement import Measurement
+from companion.core.mission import State, Transition
+from companion.core.requests import Arm, SetMode
+from companion.core.pipeline import Command, Telemetry
+from companion.core.prediction import PlatformEstimate
 
 START = datetime(2024, 5, 17, 14, 3, 9)
 
@@ -25,7 +26,7 @@ def command(t: float = 12.5, seen: bool = True) -> Command:
     detection = Detection((320.0, 240.0), ((300.0, 220.0),) * 4, 1600.0, 0.93, False, "contours") if seen else None
     return Command(
         t=t, state=State.TRACKING, v_level=(0.4, -0.2, 0.05),
-        requests=(AutopilotRequest("set_mode", "GUIDED"), AutopilotRequest("arm")), events=("acquired",),
+        requests=(SetMode("GUIDED"), Arm()), events=(Transition(State.RELOCALIZING, State.TRACKING, "acquired"),),
         detection=detection,
         measurement=Measurement(t, (0.31, -0.12, 2.9), (10.3, 4.1)) if seen else None,
         estimate=PlatformEstimate(t, (10.3, 4.1), (1.0, 0.0), ((10.3, 4.1), (10.4, 4.1)), (10.4, 4.1)),
@@ -34,7 +35,7 @@ def command(t: float = 12.5, seen: bool = True) -> Command:
 
 
 TELEMETRY = Telemetry(roll=0.01, pitch=-0.02, yaw=1.5, p_local=(10.0, 4.2, -3.0), v_local=(1.0, 0.0, 0.0),
-                      range_m=2.95, range_age_s=0.02, alt_above_home_m=2.9, armed=True, mode=4, landed_state=2)
+                      range_m=2.95, range_age_s=0.02, alt_above_home_m=2.9, armed=True, mode="GUIDED", landed_state=2)
 
 
 def read_rows(path):
@@ -62,10 +63,10 @@ def test_rows_are_written_and_parse_back(tmp_path):
     assert r["detected"] == "1" and float(r["confidence"]) == 0.93
     assert float(r["height_m"]) == 2.9 and r["height_source"] == "deck"
     assert [float(r[k]) for k in ("cmd_v_fwd", "cmd_v_right", "cmd_v_down")] == [0.4, -0.2, 0.05]
-    assert r["requests"] == "set_mode=GUIDED;arm" and r["events"] == "acquired"
+    assert r["requests"] == "set_mode=GUIDED;arm" and r["events"] == "RELOCALIZING -> TRACKING: acquired"
     assert [float(r[k]) for k in ("uav_n", "uav_e", "uav_d")] == [10.0, 4.2, -3.0]
     assert [float(r[k]) for k in ("roll", "pitch", "yaw", "range_m")] == [0.01, -0.02, 1.5, 2.95]
-    assert (r["landed_state"], r["armed"], r["mode"]) == ("2", "1", "4")
+    assert (r["landed_state"], r["armed"], r["mode"]) == ("2", "1", "GUIDED")
     empty = rows[1]
     assert empty["detected"] == "0" and empty["confidence"] == "" and empty["p_level_x"] == ""
     assert empty["uav_n"] == "" and empty["range_m"] == "" and empty["armed"] == "0"

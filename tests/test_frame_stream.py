@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from sitl_mock.frame_stream import (
+from sitl_mock.wire.frame_stream import (
     HEADER_LEN,
     FrameClient,
     FrameHeader,

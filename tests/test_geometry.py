@@ -3,10 +3,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.geometry import CameraModel, Geometry, level_to_world, rot_level_body, world_to_level
-from sitl_mock.camera import CameraConfig, DownwardCamera
-from sitl_mock.frames import rot_world_body
-from sitl_mock.platform import PlatformConfig
+from companion.core.geometry import CameraModel, Geometry, level_to_world, rot_level_body, world_to_level
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.frames import rot_world_body
+from sitl_mock.sim.platform import PlatformConfig
 
 SIM_CAMERA = DownwardCamera(CameraConfig(noise_std=0.0), PlatformConfig())
 GEOMETRY = Geometry(CameraModel())

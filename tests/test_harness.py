@@ -1,4 +1,4 @@
-"""The lockstep closed loop (sitl_mock.harness): camera schedule, telemetry, and whole flights judged by the truth.
+"""The lockstep closed loop (sitl_mock.lab.harness): camera schedule, telemetry, and whole flights judged by the truth.
 
 Flights use the `default` companion configuration and the simulator's
 defaults; each is one short cycle mission (land 6 s after takeoff) so that a
@@ -13,19 +13,20 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
-from companion.cycle_mission import CycleConfig
-from companion.mission import State
+from companion.core.cycle_mission import CycleConfig
+from companion.core.mission import State
+from companion.mavlink.telemetry import interpolate_attitude
 from sitl_mock import cli
-from sitl_mock.autopilot import Autopilot
-from sitl_mock.camera import CameraConfig
-from sitl_mock.camera_feed import CameraFeed
-from sitl_mock.campaign import CampaignSettings, summarize
-from sitl_mock.harness import LockstepFlight, TelemetryLink, run_flight, truth_sample
-from sitl_mock.platform import PlatformConfig
-from sitl_mock.scenario import Scenario
-from sitl_mock.ugv import UgvConfig
-from sitl_mock.vehicle import VehicleCommand
-from sitl_mock.world import World, WorldConfig
+from sitl_mock.sim.autopilot import Autopilot
+from sitl_mock.sim.camera import CameraConfig
+from sitl_mock.sim.camera_feed import CameraFeed
+from sitl_mock.lab.campaign import CampaignSettings, summarize
+from sitl_mock.lab.harness import LockstepFlight, TelemetryLink, run_flight, truth_sample
+from sitl_mock.sim.platform import PlatformConfig
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.vehicle import VehicleCommand
+from sitl_mock.sim.world import World, WorldConfig
 
 # The paper's own abort threshold (section 3.1): below 0.7 m an error above
 # 0.25 m sends the UAV back up, so a touchdown further off than that is one
@@ -79,22 +80,25 @@ def test_camera_feed_releases_each_frame_its_latency_after_capture():
     assert np.allclose(captures, 1 / 60, atol=1e-6)
 
 
-def test_telemetry_pairs_a_frame_with_the_attitude_nearest_its_capture_time():
+def test_the_harness_pairs_a_frame_with_telemetry_by_the_links_own_rule():
     world = World(WorldConfig(ugv=UgvConfig(trajectory="stationary")))
     ap = Autopilot(world)
     link = TelemetryLink(ap)
-    sent = []
     for _ in range(60):
         ap.step(1 / 120)
         link.poll(world.t)
-        sent.append((world.t, world.sensors.attitude.yaw))
+    sent = list(link.history.attitudes._items)
+    gaps = np.diff([a.t for a in sent])
+    assert np.all(gaps <= 1 / 50 + 1 / 120 + 1e-9)                      # 50 Hz, sent on 120 Hz steps
+    assert (sent[-1].t - sent[0].t) / len(gaps) == pytest.approx(1 / 50, abs=1 / 120 / len(gaps))
     t_capture = world.t - 0.03                             # the frame that arrives now
-    tel = link.telemetry(t_capture)
-    sent_times = [t for t, _ in link.attitude.history]
-    nearest = min(sent_times, key=lambda t: abs(t - t_capture))
-    assert abs(nearest - t_capture) <= 0.5 / 50 + 1e-9     # 50 Hz: within half a period
-    assert tel.yaw == dict(link.attitude.history)[nearest].yaw
-    assert not tel.armed and tel.alt_above_home_m == pytest.approx(0.0, abs=0.1)   # booted on the deck
+    tel = link.history.at(t_capture)
+    before = max((a for a in sent if a.t <= t_capture), key=lambda a: a.t)
+    after = min((a for a in sent if a.t > t_capture), key=lambda a: a.t)
+    expected = interpolate_attitude(before, after, (t_capture - before.t) / (after.t - before.t))
+    assert tel.yaw == pytest.approx(expected.yaw) and tel.roll == pytest.approx(expected.roll)
+    assert not tel.armed and tel.alt_above_home_m is None  # no home before the first arming, as on the wire
+    assert tel.range_m is not None and tel.range_age_s < 0.1 + 1e-9
 
 
 def test_truth_error_is_platform_minus_uav_in_the_uav_heading_frame():

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from companion.height import HeightConfig, height_above_deck
+from companion.core.height import HeightConfig, height_above_deck
 
 FUSED, RAW = HeightConfig(), HeightConfig(source="rangefinder")
 

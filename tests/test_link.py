@@ -17,27 +17,18 @@ import time
 
 import pytest
 
-from companion.link import (
-    Attitude,
-    CommandTimeout,
-    ConnectionSpec,
-    EkfStatus,
-    History,
-    LinkError,
-    MavlinkLink,
-    Timeline,
-    interpolate_attitude,
-    nearest_reading,
-    parse_connection,
-    rangefinder_reading,
-)
-from companion.mission import AutopilotRequest
+from companion.mavlink.connection import ConnectionSpec, LinkError, parse_connection
+from companion.mavlink.link import CommandTimeout, EkfStatus, MavlinkLink
+from companion.mavlink.telemetry import Attitude, History, interpolate_attitude, nearest_reading, rangefinder_reading
+from companion.mavlink.timeline import Timeline
+from companion.core.requests import Takeoff
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from sitl_mock.runner import Runner
-from sitl_mock.scenario import Scenario
-from sitl_mock.ugv import UgvConfig
-from sitl_mock.world import WorldConfig
+from sitl_mock.wire.runner import Runner
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.sensors import SensorConfig
+from sitl_mock.sim.world import WorldConfig
 
 SPEEDUP = 10.0
 WALL_S = 5.0                # generous: every wait ends on an event long before this
@@ -403,7 +394,7 @@ def test_takeoff_outside_guided_is_a_failed_result_not_an_exception(mock):
     async def scenario():
         link = await connected(mock)
         try:
-            result = await link.perform(AutopilotRequest("takeoff", 4.0))      # what the mission asks for
+            result = await link.perform(Takeoff(4.0))      # what the mission asks for
             assert (result.command, result.result, result.accepted) == ("NAV_TAKEOFF", "FAILED", False)
         finally:
             link.close()
@@ -435,7 +426,8 @@ def test_guided_takeoff_climbs_then_level_velocity_moves_north_until_the_hold_st
             await sim_seconds(link, 1.5)
             assert link.local_position.v_ned[0] > 0.8
             await sim_seconds(link, 2.0)
-            assert abs(link.local_position.v_ned[0]) < 0.15
+            # Stopped: one EKF velocity sample, within five standard deviations of the mock's noise model.
+            assert abs(link.local_position.v_ned[0]) < 5 * SensorConfig().ekf_vel_noise_mps
             link.stop_streaming()
         finally:
             link.close()

@@ -14,16 +14,18 @@ import pytest
 from pymavlink import mavutil
 
 from sitl_mock import cli
-from sitl_mock.runner import Runner
-from sitl_mock.scenario import Scenario
-from sitl_mock.ugv import UgvConfig
-from sitl_mock.world import WorldConfig
+from sitl_mock.sim.autopilot import Mode
+from sitl_mock.sim.sensors import SensorConfig
+from sitl_mock.wire.runner import Runner
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.world import WorldConfig
 
 mav = mavutil.mavlink
 SPEEDUP = 10.0
 WALL_TIMEOUT_S = 10.0       # generous: every wait below ends on a sim-time event long before this
 VEL_ONLY = 0b0000_1101_1100_0111   # use vx, vy, vz; ignore position, acceleration, yaw, yaw rate
-GUIDED, LOITER, STABILIZE = 4, 5, 0
+GUIDED, LOITER, STABILIZE = Mode.GUIDED, Mode.LOITER, Mode.STABILIZE
 
 
 # A stationary UGV: the drone starts on a deck that does not move, so displacements are the drone's own.
@@ -299,6 +301,21 @@ def test_udpout_reaches_a_ground_station_and_takes_its_replies():
 
 
 # -- flying -----------------------------------------------------------------------------
+def moved(samples, axis: str) -> float:
+    """How far a coordinate moved over the samples: the mean of the last fifth minus that of the first fifth,
+    so that one noisy EKF sample at either end does not decide it."""
+    k = max(1, len(samples) // 5)
+    return mean(getattr(m, axis) for m in samples[-k:]) - mean(getattr(m, axis) for m in samples[:k])
+
+
+def still_bound_m(samples) -> float:
+    """Five standard deviations of `moved` for a vehicle that does not move, from the mock's EKF noise model:
+    per-sample noise averaged over a fifth of the samples at each end, plus the random walk of its drift."""
+    c, k = SensorConfig(), max(1, len(samples) // 5)
+    span_s = (samples[-1].time_boot_ms - samples[0].time_boot_ms) / 1000.0
+    return 5.0 * math.sqrt(2.0 * c.ekf_pos_noise_m ** 2 / k + c.ekf_drift_m_per_sqrt_s ** 2 * span_s)
+
+
 def test_guided_flight_takeoff_velocity_timeout_loiter_and_land(gcs):
     set_interval(gcs, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0)
     set_interval(gcs, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 10.0)
@@ -307,7 +324,7 @@ def test_guided_flight_takeoff_velocity_timeout_loiter_and_land(gcs):
 
     # Climbing at 1 m/s asked for on the deck: only a takeoff lifts a landed vehicle.
     on_deck = positions(gcs, 2.0, each=lambda m: send_velocity(gcs, 0, 0, -1.0))
-    assert abs(on_deck[-1].z - on_deck[0].z) < 0.1
+    assert abs(moved(on_deck, "z")) < still_bound_m(on_deck)
     assert wait_until(gcs, "EXTENDED_SYS_STATE", lambda m: True, 1).landed_state == mav.MAV_LANDED_STATE_ON_GROUND
 
     assert command(gcs, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0) == mav.MAV_RESULT_ACCEPTED
@@ -328,18 +345,18 @@ def test_guided_flight_takeoff_velocity_timeout_loiter_and_land(gcs):
     assert mean(m.vx for m in after if 1500 <= m.time_boot_ms - t_last <= 2800) > 0.4
     stopped = [m for m in after if m.time_boot_ms - t_last >= 4500]
     assert abs(mean(m.vx for m in stopped)) < 0.1
-    assert abs(stopped[-1].x - stopped[0].x) < 0.15
+    assert abs(moved(stopped, "x")) < still_bound_m(stopped)
 
     # LOITER holds position: guided setpoints are ignored.
     set_mode(gcs, LOITER)
     held = positions(gcs, 2.0, each=lambda m: send_velocity(gcs, 0.5, 0, 0))
-    assert math.hypot(held[-1].x - held[0].x, held[-1].y - held[0].y) < 0.2
+    assert math.hypot(moved(held, "x"), moved(held, "y")) < still_bound_m(held)
 
     assert command(gcs, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     seen = []
     wait_until(gcs, "EXTENDED_SYS_STATE", lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, 20, seen)
     hb = wait_until(gcs, "HEARTBEAT", lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, 3, seen)
-    assert hb.custom_mode == 9 and hb.system_status == mav.MAV_STATE_STANDBY      # still LAND, disarmed
+    assert hb.custom_mode == Mode.LAND and hb.system_status == mav.MAV_STATE_STANDBY      # still LAND, disarmed
     assert "Disarming motors: landed" in [m.text for m in seen if m.get_type() == "STATUSTEXT"]
 
 

@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from companion.detection import PlatformDetector
-from companion.geometry import CameraModel, Geometry, world_to_level
-from companion.measurement import MeasurementConfig, measure
-from sitl_mock.camera import CameraConfig, DownwardCamera
-from sitl_mock.platform import PlatformConfig, PlatformPose
+from companion.core.detection import PlatformDetector
+from companion.core.geometry import CameraModel, Geometry, world_to_level
+from companion.core.measurement import MeasurementConfig, measure
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 CAM = DownwardCamera(CameraConfig(), PlatformConfig(), seed=3)
 GEOMETRY = Geometry(CameraModel())

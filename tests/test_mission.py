@@ -1,9 +1,10 @@
 """Every transition of the mission state machine (section 3.1, Figure 2)."""
 
-from companion.control import ControlConfig
-from companion.mission import (
-    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Mission, MissionConfig, MissionInputs, State,
+from companion.core.control import ControlConfig
+from companion.core.mission import (
+    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Mission, MissionConfig, MissionInputs, PlatformLost, Signal, State,
 )
+from companion.core.requests import SetMode, Takeoff
 
 CONTROL = ControlConfig()
 AIR = dict(armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR)
@@ -29,14 +30,14 @@ def mission(state=State.TRACKING, **cfg) -> Mission:
 def test_takeoff_asks_for_guided_then_arming_then_nav_takeoff():
     m = Mission(MissionConfig(), CONTROL)
     ground = dict(seen=False, height_m=0.0, range_m=0.01, alt_above_home_m=0.0, landed_state=LANDED_ON_GROUND)
-    out = m.step(inputs(0.0, signals={"takeoff"}, armed=False, mode=0, **ground))
+    out = m.step(inputs(0.0, signals={Signal.TAKEOFF}, armed=False, mode="STABILIZE", **ground))
     assert out.state == State.TAKING_OFF
-    assert [r.kind for r in out.requests] == ["set_mode"] and out.requests[0].value == "GUIDED"
+    assert [r.kind for r in out.requests] == ["set_mode"] and out.requests[0] == SetMode("GUIDED")
     assert out.vz_mps is None                               # no setpoints before the vehicle is airborne
     out = m.step(inputs(0.1, armed=False, **ground))
     assert [r.kind for r in out.requests] == ["arm"]
     out = m.step(inputs(0.2, **ground))
-    assert [(r.kind, r.value) for r in out.requests] == [("takeoff", 4.0)]
+    assert list(out.requests) == [Takeoff(4.0)]
     assert m.step(inputs(0.3, **ground)).requests == ()      # not repeated before the retry time
     assert [r.kind for r in m.step(inputs(1.3, **ground)).requests] == ["takeoff"]
 
@@ -68,7 +69,7 @@ def test_tracking_holds_the_nominal_height():
 
 def test_land_signal_starts_landing_at_0_3_mps_then_2_mps_below_0_7_m():
     m = mission()
-    out = m.step(inputs(0.1, signals={"land"}))
+    out = m.step(inputs(0.1, signals={Signal.LAND}))
     assert out.state == State.LANDING and out.vz_mps == 0.3 and out.horizontal
     assert m.step(inputs(0.2, height_m=0.6, range_m=0.6)).vz_mps == 2.0
 
@@ -103,16 +104,16 @@ def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck(
 def test_relocalizing_returns_to_tracking_when_seen_and_lands_only_after_reaching_4_m_again():
     m = mission(State.RELOCALIZING)
     assert m.step(inputs(1.0, seen=True, height_m=2.0)).state == State.TRACKING
-    assert m.step(inputs(1.1, signals={"land"}, height_m=2.5)).state == State.TRACKING   # not yet
+    assert m.step(inputs(1.1, signals={Signal.LAND}, height_m=2.5)).state == State.TRACKING   # not yet
     m.step(inputs(1.2, height_m=4.0))
-    assert m.step(inputs(1.3, signals={"land"}, height_m=4.0)).state == State.LANDING
+    assert m.step(inputs(1.3, signals={Signal.LAND}, height_m=4.0)).state == State.LANDING
 
 
 def test_relocalization_ceiling_holds_and_reports_lost():
     m = mission(State.RELOCALIZING, relocalize_ceiling_m=8.0)
     out = m.step(inputs(1.0, seen=False, height_m=8.1))
     assert out.lost and out.vz_mps == 0.0
-    assert any("lost" in e for e in out.events)
+    assert PlatformLost() in out.events
     out = m.step(inputs(2.0, seen=True, height_m=8.1))
     assert out.state == State.TRACKING and not out.lost
 
@@ -143,7 +144,7 @@ def test_the_loss_timer_is_suspended_on_the_deck():
 
 def test_abort_during_landing_goes_back_to_tracking():
     m = mission(State.LANDING)
-    out = m.step(inputs(0.1, signals={"abort"}, height_m=2.0, range_m=2.0))
+    out = m.step(inputs(0.1, signals={Signal.ABORT}, height_m=2.0, range_m=2.0))
     assert out.state == State.TRACKING and out.vz_mps < 0
 
 

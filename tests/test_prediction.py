@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from companion.prediction import PlatformPredictor, PredictionConfig
+from companion.core.prediction import PlatformPredictor, PredictionConfig
 
 PAPER = PredictionConfig()
 DEFAULT = PredictionConfig(q_model="white_noise", q=0.5, r=0.01, gate_sigma=4.0, reset_after_s=1.0)

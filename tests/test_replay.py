@@ -17,12 +17,12 @@ from companion.camera import T_SIM, Frame
 from companion.cli import main
 from companion.config import load_config
 from companion.flight_log import INDEX_NAME, FlightLog, Recorder, RecordingError
-from companion.mission import LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, State
-from companion.pipeline import Telemetry
-from companion.pipeline import initial_state
+from companion.core.mission import LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, State
+from companion.core.pipeline import Telemetry
+from companion.core.pipeline import initial_state
 from companion.replay import replay_recording
-from sitl_mock.camera import CameraConfig, DownwardCamera
-from sitl_mock.platform import PlatformPose
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.platform import PlatformPose
 
 FRAMES, RATE_HZ, T0 = 20, 60.0, 100.0
 HEIGHT_M, DECK_TOP_M = 4.0, 0.5

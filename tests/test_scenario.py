@@ -2,7 +2,8 @@ import math
 
 import pytest
 
-from sitl_mock.scenario import CONFIG_DIR, Scenario, ScenarioError, load_scenario, scenario_from_dict
+from sitl_mock.lab.scenarios import CONFIG_DIR, ScenarioError, load_scenario, scenario_from_dict
+from sitl_mock.sim.scenario import Scenario
 
 
 @pytest.mark.parametrize("path", sorted((CONFIG_DIR / "scenarios").glob("*.yaml")), ids=lambda p: p.stem)

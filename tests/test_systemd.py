@@ -22,7 +22,7 @@ import pytest
 from companion import sd_notify
 from companion.camera import parse_camera_source
 from companion.cli import build_parser
-from companion.link import parse_connection
+from companion.mavlink.connection import parse_connection
 
 REPO = Path(__file__).resolve().parent.parent
 UNIT = REPO / "systemd" / "companion.service"

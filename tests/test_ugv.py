@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl_mock.ugv import Ugv, UgvConfig
+from sitl_mock.sim.ugv import Ugv, UgvConfig
 
 
 def drive(config: UgvConfig, seconds: float, dt: float = 0.05, seed: int = 0) -> tuple[Ugv, np.ndarray]:

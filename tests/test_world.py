@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from sitl_mock.platform import PlatformConfig
-from sitl_mock.sensors import SensorConfig
-from sitl_mock.ugv import UgvConfig
-from sitl_mock.vehicle import GRAVITY_MPS2, VehicleCommand
-from sitl_mock.world import WindConfig, World, WorldConfig
+from sitl_mock.sim.platform import PlatformConfig
+from sitl_mock.sim.sensors import SensorConfig
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.vehicle import GRAVITY_MPS2, VehicleCommand
+from sitl_mock.sim.world import WindConfig, World, WorldConfig
 
 DT = 1 / 120
 QUIET = SensorConfig(rangefinder_noise_m=0.0, accel_noise_mps2=0.0, attitude_noise_rad=0.0,

@@ -13,14 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.control import HeightAdaptivePI
-from companion.detection import Detection, PlatformDetector
-from companion.geometry import Geometry, world_to_level
-from companion.height import HeightEstimate, height_above_deck
-from companion.measurement import Measurement, horizontal_error, measure
-from companion.mission import LANDED_ON_GROUND, AutopilotRequest, Mission, MissionInputs, State
-from companion.prediction import PlatformEstimate, PlatformPredictor
-from companion.config import CompanionConfig
+from companion.core.control import HeightAdaptivePI
+from companion.core.detection import Detection, PlatformDetector
+from companion.core.geometry import Geometry, world_to_level
+from companion.core.height import HeightEstimate, height_above_deck
+from companion.core.measurement import Measurement, horizontal_error, measure
+from companion.core.mission import LANDED_ON_GROUND, Event, Mission, MissionInputs, Signal, State
+from companion.core.prediction import PlatformEstimate, PlatformPredictor
+from companion.core.config import CoreConfig
+from companion.core.requests import AutopilotRequest
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ class Telemetry:
     range_age_s: float = math.inf
     alt_above_home_m: float | None = None                 # home.z - local.z (home is on the deck)
     armed: bool = False
-    mode: int = 0                                         # ArduCopter custom_mode
+    mode: str = ""                                        # ArduCopter mode name (custom_mode, named)
     landed_state: int = 0                                 # MAV_LANDED_STATE
 
 
@@ -46,7 +47,7 @@ class Observation:
     telemetry: Telemetry
     frame: np.ndarray | None = None                       # BGR; or give the detection instead
     detection: Detection | None = None
-    signals: frozenset[str] = frozenset()                 # takeoff, land, abort
+    signals: frozenset[Signal] = frozenset()
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class Command:
     v_level: tuple[float, float, float] | None            # forward, right, down (m/s); None: send nothing
     yaw_rate: float = 0.0
     requests: tuple[AutopilotRequest, ...] = ()
-    events: tuple[str, ...] = ()
+    events: tuple[Event, ...] = ()
     lost: bool = False
     detection: Detection | None = None
     measurement: Measurement | None = None
@@ -83,8 +84,8 @@ def initial_state(telemetry: Telemetry) -> State:
 
 
 class Pipeline:
-    def __init__(self, config: CompanionConfig | None = None, state: State = State.LANDED):
-        self.config = config = config or CompanionConfig()
+    def __init__(self, config: CoreConfig | None = None, state: State = State.LANDED):
+        self.config = config = config or CoreConfig()
         self.detector = PlatformDetector(config.detection)
         self.geometry = Geometry(config.camera)
         self.predictor = PlatformPredictor(config.prediction)

@@ -27,7 +27,7 @@ lines to lines, and the centre of a square is where its diagonals cross, so
 the crossing of the image quadrilateral's diagonals (``centroid="diagonals"``)
 is the projection of the deck's centre exactly, at any tilt.
 
-Pixel convention (OpenCV's, as ``sitl_mock.camera``): integer (u, v) is the
+Pixel convention (OpenCV's, as ``sitl_mock.sim.camera``): integer (u, v) is the
 centre of pixel ``img[v, u]``, so pixel indices are coordinates as they are.
 Two boundary-point sources need a correction to sit on the mask's edge
 itself: contour points are the outermost mask pixels' centres (half a pixel

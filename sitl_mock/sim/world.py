@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_mock.frames import wrap_pi
-from sitl_mock.platform import PlatformConfig, PlatformPose
-from sitl_mock.sensors import SensorConfig, Sensors
-from sitl_mock.ugv import Ugv, UgvConfig
-from sitl_mock.vehicle import Multicopter, MulticopterConfig, VehicleCommand, VehicleState
+from sitl_mock.sim.frames import wrap_pi
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
+from sitl_mock.sim.sensors import SensorConfig, Sensors
+from sitl_mock.sim.ugv import Ugv, UgvConfig
+from sitl_mock.sim.vehicle import Multicopter, MulticopterConfig, VehicleCommand, VehicleState
 
 LIFTOFF_CLIMB_MPS = 0.1  # an upward demand larger than this leaves the surface
 

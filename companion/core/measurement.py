@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.detection import Detection
-from companion.geometry import Geometry, level_to_world, tilt_rad
+from companion.core.detection import Detection
+from companion.core.geometry import Geometry, level_to_world, tilt_rad
 
 
 @dataclass(frozen=True)

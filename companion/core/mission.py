@@ -25,11 +25,20 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
-from companion.control import ControlConfig, hold_height_vz, landing_vz
+from companion.core.control import ControlConfig, hold_height_vz, landing_vz
+from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
 
 # MAV_LANDED_STATE values, as the autopilot reports them.
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
-MODE_GUIDED = 4          # ArduCopter custom_mode
+MODE_GUIDED = "GUIDED"   # ArduCopter mode names, as the link and the simulator name custom_mode
+
+
+class Signal(str, Enum):
+    """An operator's signal (section 3.1): from a ground station, the cycle missions or the supervisor."""
+
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    ABORT = "abort"
 
 
 class State(str, Enum):
@@ -58,24 +67,39 @@ class MissionConfig:
 
 
 @dataclass(frozen=True)
-class AutopilotRequest:
-    """A discrete request to the autopilot: kind is set_mode, arm, disarm or takeoff."""
+class Transition:
+    """The mission changed state."""
 
-    kind: str
-    value: float | str | None = None
+    before: State
+    after: State
+    why: str
+
+    def __str__(self) -> str:
+        return f"{self.before.value} -> {self.after.value}: {self.why}"
+
+
+@dataclass(frozen=True)
+class PlatformLost:
+    """RELOCALIZING reached its ceiling without seeing the platform: it holds there."""
+
+    def __str__(self) -> str:
+        return "platform lost: holding at the re-localization ceiling"
+
+
+Event = Transition | PlatformLost
 
 
 @dataclass(frozen=True)
 class MissionInputs:
     t: float
-    signals: frozenset[str]                 # operator signals: takeoff, land, abort
+    signals: frozenset[Signal]
     seen: bool                              # the platform was detected in this frame
     measured_error_m: float | None          # horizontal distance to the platform measured in this frame
     height_m: float | None                  # above the deck top
     range_m: float | None                   # fresh rangefinder reading, None if stale/absent
     alt_above_home_m: float | None
     armed: bool
-    mode: int
+    mode: str                               # the autopilot's mode, by name
     landed_state: int
     v_uav_world: tuple[float, float] | None
     v_platform_world: tuple[float, float] | None
@@ -87,7 +111,7 @@ class MissionOutput:
     vz_mps: float | None                    # down velocity; None: send no velocity setpoint
     horizontal: bool                        # whether the horizontal controller runs
     requests: tuple[AutopilotRequest, ...] = ()
-    events: tuple[str, ...] = ()
+    events: tuple[Event, ...] = ()
     lost: bool = False
 
 
@@ -98,7 +122,7 @@ class _Memory:
     high_error_since: float | None = None  # LANDING: since when the error has been above the limit
     ready_to_land: bool = False            # at nominal height since (re-)acquisition
     lost: bool = False
-    last_request: dict[str, float] = field(default_factory=dict)
+    last_request: dict[type, float] = field(default_factory=dict)
 
 
 class Mission:
@@ -108,24 +132,24 @@ class Mission:
         self.state = state
         self.m = _Memory()
 
-    def _go(self, state: State, events: list[str], why: str) -> None:
-        events.append(f"{self.state.value} -> {state.value}: {why}")
+    def _go(self, state: State, events: list[Event], why: str) -> None:
+        events.append(Transition(self.state, state, why))
         self.state = state
         if state != State.LANDED:
             self.m.low_range_since = None
         self.m.high_error_since = None
 
-    def _request(self, t: float, kind: str, value=None) -> AutopilotRequest | None:
-        last = self.m.last_request.get(kind)
+    def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
+        last = self.m.last_request.get(type(request))
         if last is not None and t - last < self.config.request_retry_s:
             return None
-        self.m.last_request[kind] = t
-        return AutopilotRequest(kind, value)
+        self.m.last_request[type(request)] = t
+        return request
 
     def step(self, x: MissionInputs) -> MissionOutput:
         c, m = self.config, self.m
         started_in = self.state
-        events: list[str] = []
+        events: list[Event] = []
         requests: list[AutopilotRequest | None] = []
         if x.seen:
             m.last_seen_t = x.t
@@ -134,9 +158,9 @@ class Mission:
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
 
         if self.state == State.LANDED:
-            if x.armed and x.landed_state == LANDED_ON_GROUND and "takeoff" not in x.signals:
-                requests.append(self._request(x.t, "disarm"))
-            if "takeoff" in x.signals:
+            if x.armed and x.landed_state == LANDED_ON_GROUND and Signal.TAKEOFF not in x.signals:
+                requests.append(self._request(x.t, Disarm()))
+            if Signal.TAKEOFF in x.signals:
                 m.last_request.clear()
                 m.ready_to_land = False
                 self._go(State.TAKING_OFF, events, "takeoff signal")
@@ -146,11 +170,11 @@ class Mission:
                         and x.alt_above_home_m > c.airborne_height_m)
             if not airborne:
                 if x.mode != MODE_GUIDED:
-                    requests.append(self._request(x.t, "set_mode", "GUIDED"))
+                    requests.append(self._request(x.t, SetMode(MODE_GUIDED)))
                 elif not x.armed:
-                    requests.append(self._request(x.t, "arm"))
+                    requests.append(self._request(x.t, Arm()))
                 elif x.landed_state == LANDED_ON_GROUND:
-                    requests.append(self._request(x.t, "takeoff", c.takeoff_altitude_m))
+                    requests.append(self._request(x.t, Takeoff(c.takeoff_altitude_m)))
                 return self._out(None, False, requests, events)
             if at_height or (x.height_m is not None and x.height_m > self.control.tracking_height_m):
                 if m.last_seen_t is None:
@@ -177,27 +201,27 @@ class Mission:
                 ceiling = x.height_m is not None and x.height_m >= c.relocalize_ceiling_m
                 if ceiling and not m.lost:
                     m.lost = True
-                    events.append("platform lost: holding at the re-localization ceiling")
+                    events.append(PlatformLost())
                 return self._out(0.0 if m.lost else -self.control.climb_mps, False, requests, events)
 
         if self.state == State.TRACKING:
             if at_height:
                 m.ready_to_land = True
-            if "land" in x.signals and m.ready_to_land:
+            if Signal.LAND in x.signals and m.ready_to_land:
                 self._go(State.LANDING, events, "land signal")
             else:
                 vz = hold_height_vz(self.control, x.height_m, self.control.tracking_height_m) if x.height_m is not None else 0.0
                 return self._out(vz, True, requests, events)
 
         if self.state == State.LANDING:
-            if "abort" in x.signals:
+            if Signal.ABORT in x.signals:
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "abort signal")
                 return self._out(-self.control.climb_mps, True, requests, events)
             if self._touchdown(x):
                 self._go(State.LANDED, events, "touchdown")
                 m.last_request.clear()
-                requests.append(self._request(x.t, "disarm"))
+                requests.append(self._request(x.t, Disarm()))
                 return self._out(None, False, requests, events)
             rng = x.range_m if x.range_m is not None else x.height_m
             vz = landing_vz(self.control, rng) if rng is not None else self.control.descent_high_mps

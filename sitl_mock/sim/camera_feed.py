@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl_mock.camera import CameraConfig, DownwardCamera
-from sitl_mock.platform import PlatformConfig
-from sitl_mock.world import World
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.platform import PlatformConfig
+from sitl_mock.sim.world import World
 
 _TIME_EPS_S = 1e-9     # sim times are sums of float steps: 1/60 s must not slip by one step
 

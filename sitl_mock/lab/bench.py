@@ -1,4 +1,4 @@
-"""Simulator speed figures: `python -m sitl_mock.bench` (or `make bench`).
+"""Simulator speed figures: `python -m sitl_mock.lab.bench` (or `make bench`).
 
 Prints the cost of one world + autopilot step, of one rendered 640x480 frame,
 and how many times faster than real time world + autopilot + renderer run
@@ -17,13 +17,13 @@ import cv2
 import numpy as np
 
 from companion.config import load_config
-from companion.mission import State
-from companion.pipeline import Observation, Pipeline, Telemetry
-from sitl_mock.autopilot import Arm, Autopilot, Frame, Mode, PositionTarget, SetMode, Takeoff
-from sitl_mock.bench_camera import bench_render
-from sitl_mock.camera import DownwardCamera
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import World
+from companion.core.mission import State
+from companion.core.pipeline import Observation, Pipeline, Telemetry
+from sitl_mock.sim.autopilot import Arm, Autopilot, Frame, Mode, PositionTarget, SetMode, Takeoff
+from sitl_mock.lab.bench_camera import bench_render
+from sitl_mock.sim.camera import DownwardCamera
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.world import World
 
 PHYSICS_DT = 1 / 120
 VEL_ONLY = 0b0000_1101_1100_0111

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl_mock.autopilot import (
+from sitl_mock.sim.autopilot import (
     FORCE_MAGIC,
     Arm,
     Autopilot,
@@ -43,7 +43,7 @@ from sitl_mock.autopilot import (
     IGNORE_YAW,
     IGNORE_YAW_RATE,
 )
-from sitl_mock.vehicle import GRAVITY_MPS2
+from sitl_mock.sim.vehicle import GRAVITY_MPS2
 
 log = logging.getLogger(__name__)
 

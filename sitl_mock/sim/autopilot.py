@@ -16,21 +16,18 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
+from pymavlink import mavutil
 
-from sitl_mock.frames import level_to_world_xy, wrap_pi
-from sitl_mock.vehicle import VehicleCommand
-from sitl_mock.world import World
+from sitl_mock.sim.frames import level_to_world_xy, wrap_pi
+from sitl_mock.sim.vehicle import VehicleCommand
+from sitl_mock.sim.world import World
 
 
-class Mode(IntEnum):
-    """ArduCopter custom_mode numbers (the modes this model implements)."""
-
-    STABILIZE = 0
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    LAND = 9
-    BRAKE = 17
+# The modes this model implements, with ArduCopter's custom_mode numbers as pymavlink knows them (the
+# companion's link takes them from there too: one definition on both sides of the wire).
+_MODE_NUMBERS = {name: number for number, name in mavutil.mode_mapping_acm.items()}
+Mode = IntEnum("Mode", {name: _MODE_NUMBERS[name] for name in ("STABILIZE", "GUIDED", "LOITER", "RTL", "LAND",
+                                                               "BRAKE")})
 
 
 class MavResult(IntEnum):

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_mock.frames import world_to_level_xy, wrap_pi
+from sitl_mock.sim.frames import world_to_level_xy, wrap_pi
 
 GRAVITY_MPS2 = 9.80665
 

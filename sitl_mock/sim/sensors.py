@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_mock.frames import rot_world_body
-from sitl_mock.platform import PlatformConfig, PlatformPose
-from sitl_mock.vehicle import GRAVITY_MPS2, VehicleState
+from sitl_mock.sim.frames import rot_world_body
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
+from sitl_mock.sim.vehicle import GRAVITY_MPS2, VehicleState
 
 
 @dataclass(frozen=True)

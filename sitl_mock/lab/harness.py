@@ -2,18 +2,16 @@
 
 Physics runs at 1/120 s through `Autopilot.step`. Every camera frame is
 rendered from the ground truth at its capture time and handed to the
-companion's `Pipeline` when it is delivered, `latency_s` later (the same
+companion's `Supervisor` (the very rules the flight service flies by, with
+the pipeline inside) when it is delivered, `latency_s` later (the same
 `CameraFeed` as the real-time runner). The companion never sees the truth: it
 gets what a companion gets on the wire (`TelemetryLink`): attitude at 50 Hz
 and local position/velocity at 30 Hz from the autopilot's sensor readings,
-stamped when sent, each frame paired with the samples nearest its capture
-time; the rangefinder at its own rate with its sample time (readings out
-of range are dropped, except below the minimum: resting on the deck reads
-about 0, and "closer than the minimum" is what the companion must know to
-tell a touchdown); armed, mode and landed state as the autopilot has them. What the companion asks for
-(requests and velocity setpoints) reaches the autopilot `link_latency_s`
-later, as over a serial or UDP link. The operator's signals come from a
-`CycleMission`.
+the rangefinder at its own rate, armed, mode and landed state, all in the
+link's own `TelemetryHistory`, and each frame is paired with it by the link's
+rule (`TelemetryHistory.at`). What the supervisor decides (requests and
+velocity setpoints) reaches the autopilot `link_latency_s` later, as over a
+serial or UDP link. The operator's signals come from a `CycleMission`.
 
 Everything the harness reports is ground truth: the errors, the touchdowns,
 and whether a landing succeeded (see `AttemptJudge`).
@@ -30,14 +28,18 @@ from pathlib import Path
 from typing import Callable
 
 from companion.config import CompanionConfig
-from companion.cycle_mission import CycleConfig, CycleMission
-from companion.mission import AutopilotRequest, State
-from companion.pipeline import Command, Observation, Pipeline, Telemetry
-from sitl_mock.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
+from companion.core import requests as companion_requests
+from companion.core.cycle_mission import CycleConfig, CycleMission
+from companion.core.mission import State
+from companion.core.pipeline import Command
+from companion.core.requests import AutopilotRequest
+from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
+from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
+from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
                                  Mode, PositionTarget, Request, SetMode, Takeoff)
-from sitl_mock.camera_feed import CameraFeed, CapturedFrame
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import World
+from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.world import World
 
 PHYSICS_DT_S = 1.0 / 120.0
 ATTITUDE_RATE_HZ = 50.0
@@ -104,66 +106,60 @@ class ErrorStats:
 
 
 # -- what the companion receives -----------------------------------------------------------
-class _Stream:
-    """One periodic telemetry message: the autopilot's latest reading, sent every 1/rate s, stamped when sent."""
-
-    def __init__(self, rate_hz: float, read: Callable[[], object]):
-        self.period_s = 1.0 / rate_hz
-        self.read = read
-        self.next_s = 0.0
-        self.history: deque[tuple[float, object]] = deque(maxlen=max(2, int(HISTORY_S * rate_hz)))
-
-    def poll(self, t: float) -> None:
-        if t + _TIME_EPS_S >= self.next_s:
-            self.next_s += self.period_s
-            if self.next_s <= t:
-                self.next_s = t + self.period_s
-            reading = self.read()
-            if reading is not None:
-                self.history.append((t, reading))
-
-    def nearest(self, t: float):
-        """The sample sent nearest to t (only samples already received exist)."""
-        return min(self.history, key=lambda sample: abs(sample[0] - t))[1] if self.history else None
-
-
 class TelemetryLink:
-    """The companion's view of the autopilot, as MAVLink telemetry would give it."""
+    """The companion's view of the autopilot, as MAVLink telemetry gives it: the same `TelemetryHistory`
+    the link fills, read with the same pairing rule.
+
+    Attitude and local position are sent every 1/rate s, stamped when sent (as the mock's server stamps
+    them with its time_boot_ms); each rangefinder reading is passed on with its sample time, with
+    `rangefinder_reading`'s rule for readings below the minimum and beyond the maximum; the vehicle's
+    state (armed, mode, landed state) as the autopilot has it; home once the autopilot has one (it sets
+    it at arming; HOME_POSITION is not sent before).
+    """
 
     def __init__(self, autopilot: Autopilot, attitude_rate_hz: float = ATTITUDE_RATE_HZ,
                  position_rate_hz: float = POSITION_RATE_HZ):
-        sensors = autopilot.world.sensors
         self.autopilot = autopilot
-        self.attitude = _Stream(attitude_rate_hz, lambda: sensors.attitude)
-        self.position = _Stream(position_rate_hz, lambda: sensors.ekf)
-        self._sensors = sensors
-        self._range_min_m = autopilot.world.config.sensors.rangefinder_min_m
-        self._range = None                   # latest usable reading
-        # Until the first arming sets home, the EKF origin stands in: the vehicle boots on the deck.
-        self._boot_z = sensors.ekf.p_local[2]
+        self.history = TelemetryHistory(HISTORY_S)
+        self._sensors = autopilot.world.sensors
+        cfg = autopilot.world.config.sensors
+        self._range_limits_cm = (round(cfg.rangefinder_min_m * 100.0), round(cfg.rangefinder_max_m * 100.0))
+        self._periods = (1.0 / attitude_rate_hz, 1.0 / position_rate_hz)
+        self._next = [0.0, 0.0]
 
     def poll(self, t: float) -> None:
-        self.attitude.poll(t)
-        self.position.poll(t)
-        r = self._sensors.range
-        # A reading below the minimum is still news: the surface is closer than the minimum.
-        # Resting on the deck the beam reads about 0, under the minimum most of the time.
-        usable = r is not None and (r.in_range or r.distance_m <= self._range_min_m)
-        if usable and (self._range is None or r.t > self._range.t):
-            self._range = r
-
-    def telemetry(self, t_capture: float) -> Telemetry:
+        s, h = self._sensors, self.history
+        if self._due(0, t) and s.attitude is not None:
+            a = s.attitude
+            h.attitudes.add(Attitude(t, a.roll, a.pitch, a.yaw, (a.rollspeed, a.pitchspeed, a.yawspeed)))
+        if self._due(1, t) and s.ekf is not None:
+            h.positions.add(LocalPosition(t, s.ekf.p_local, s.ekf.v_local))
+        r = s.range
+        if r is not None and (h.ranges.latest is None or r.t > h.ranges.latest.t):
+            h.ranges.add(rangefinder_reading(r.t, round(r.distance_m * 100.0), *self._range_limits_cm))
         ap = self.autopilot
-        att, ekf = self.attitude.nearest(t_capture), self.position.nearest(t_capture)
-        home_z = ap.home_local[2] if ap.home_local is not None else self._boot_z   # home stays after a disarm
-        return Telemetry(
-            roll=att.roll, pitch=att.pitch, yaw=att.yaw,
-            p_local=ekf.p_local, v_local=ekf.v_local,
-            range_m=self._range.distance_m if self._range else None,
-            # Negative when the reading came after the exposure but before the frame arrived.
-            range_age_s=t_capture - self._range.t if self._range else math.inf,
-            alt_above_home_m=float(home_z - ekf.p_local[2]),
-            armed=ap.armed, mode=int(ap.mode), landed_state=int(ap.landed_state),
+        h.vehicle = Vehicle(t, ap.armed, int(ap.mode), ap.mode.name, int(ap.landed_state), 0)
+        if ap.home_local is not None and (h.home is None or tuple(h.home.p_ned) != tuple(ap.home_local)):
+            h.home = Home(t, tuple(float(v) for v in ap.home_local))
+
+    def _due(self, i: int, t: float) -> bool:
+        if t + _TIME_EPS_S < self._next[i]:
+            return False
+        self._next[i] += self._periods[i]
+        if self._next[i] <= t:
+            self._next[i] = t + self._periods[i]
+        return True
+
+    def health(self, t: float, frame_age_s: float = 0.0) -> Health:
+        """What the service's health checks would see: the world's own link is always alive."""
+        pos, rng = self.history.positions.latest, self.history.ranges.latest
+        battery = self._sensors.battery
+        return Health(
+            heartbeat_age_s=0.0, vehicle_known=True,
+            position_age_s=t - pos.t if pos is not None else math.inf,
+            range_age_s=abs(t - rng.t) if rng is not None else math.inf,
+            frame_age_s=frame_age_s,
+            battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )
 
 
@@ -176,12 +172,13 @@ class CommandLink:
         self.rejected: list[tuple[float, Request]] = []
         self._queue: deque[tuple[float, Request | PositionTarget]] = deque()
 
-    def send(self, t: float, command: Command) -> None:
-        for request in command.requests:
+    def send(self, t: float, decision: Decision) -> None:
+        for request in decision.requests:
             self._queue.append((t + self.latency_s, to_autopilot_request(request)))
-        if command.v_level is not None:
-            target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(command.v_level),
-                                    yaw_rate=command.yaw_rate)
+        if decision.setpoint is not None:
+            *velocity, yaw_rate = decision.setpoint
+            target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(velocity),
+                                    yaw_rate=yaw_rate)
             self._queue.append((t + self.latency_s, target))
 
     def deliver(self, t: float) -> None:
@@ -194,15 +191,15 @@ class CommandLink:
 
 
 def to_autopilot_request(request: AutopilotRequest) -> Request:
-    if request.kind == "set_mode":
-        return SetMode(Mode[request.value])
-    if request.kind == "arm":
+    if isinstance(request, companion_requests.SetMode):
+        return SetMode(Mode[request.mode])
+    if isinstance(request, companion_requests.Arm):
         return Arm()
-    if request.kind == "disarm":
+    if isinstance(request, companion_requests.Disarm):
         return Disarm()
-    if request.kind == "takeoff":
-        return Takeoff(float(request.value))
-    raise ValueError(f"unknown autopilot request {request.kind!r}")
+    if isinstance(request, companion_requests.Takeoff):
+        return Takeoff(request.altitude_m)
+    raise ValueError(f"unknown autopilot request {request!r}")
 
 
 # -- attempts, judged by the truth ---------------------------------------------------------
@@ -356,8 +353,8 @@ class LockstepFlight:
         self.world = World(world_config)
         self.autopilot = Autopilot(self.world, scenario.autopilot)
         self.feed = CameraFeed(scenario.camera, world_config.platform, seed)
-        self.pipeline = Pipeline(companion_config)
         self.mission = CycleMission(cycles)
+        self.supervisor = Supervisor(companion_config, companion_config.service.safety, self.mission)
         self.telemetry = TelemetryLink(self.autopilot)
         self.link = CommandLink(self.autopilot, link_latency_s)
         self.judge = AttemptJudge(self.world, self.mission)
@@ -366,11 +363,12 @@ class LockstepFlight:
         self.physics_dt_s = physics_dt_s
         self.settle_s = settle_s
         self.progress = progress
-        self.state = self.pipeline.state
+        self.state = self.supervisor.state
         self.relocalizations = 0
         self.frames = 0
         self.done_t: float | None = None
         self.last_command: Command | None = None
+        self.last_decision: Decision | None = None
         self._trace: list[LogRow] | None = [] if keep_trace else None
         self._truth_at_capture: dict[int, TruthSample] = {}
         self._log_file = open(log_path, "w", newline="") if log_path is not None else None
@@ -405,22 +403,21 @@ class LockstepFlight:
 
     def _companion_step(self, frame: CapturedFrame) -> None:
         t = frame.t_capture_s
-        obs = Observation(t, self.telemetry.telemetry(t), frame=frame.frame, signals=self.mission.signals(t))
-        cmd = self.pipeline.step(obs)
-        if cmd.state == State.RELOCALIZING and self.state != State.RELOCALIZING:
-            self.relocalizations += 1
-        self.state = cmd.state
-        self.mission.observe(t, cmd.state)
+        inputs = StepInputs(t, self.telemetry.history.at(t), self.telemetry.health(self.world.t), frame.frame)
+        decision = self.supervisor.step(inputs)
+        self.relocalizations += sum(c.after == State.RELOCALIZING for c in decision.transitions)
+        self.state = decision.state
         if self.mission.done and self.done_t is None:
             self.done_t = self.world.t
-        self.link.send(self.world.t, cmd)
-        self.last_command = cmd
+        self.link.send(self.world.t, decision)
+        self.last_decision = decision
+        self.last_command = decision.command
         self.frames += 1
         truth = self._truth_at_capture.pop(frame.seq)
         if truth.airborne:
             self.errors.add(truth.error_x, truth.error_y)
         if self._log or self._trace is not None:
-            row = _log_row(truth, cmd)
+            row = _log_row(truth, decision)
             if self._log:
                 self._log.writerow(_csv_values(row))
             if self._trace is not None:
@@ -474,11 +471,13 @@ def run_flight(scenario: Scenario, companion_config: CompanionConfig, cycles: Cy
     return LockstepFlight(scenario, companion_config, cycles, seed, max_sim_s, log_path, progress, **options).run()
 
 
-def _log_row(truth: TruthSample, cmd: Command) -> LogRow:
-    e, est, v = cmd.error_level, cmd.estimate, cmd.v_level
+def _log_row(truth: TruthSample, decision: Decision) -> LogRow:
+    cmd = decision.command
+    e, est = (cmd.error_level, cmd.estimate) if cmd is not None else (None, None)
+    v = decision.setpoint[:3] if decision.setpoint is not None else None
     return LogRow(
-        truth.t, cmd.state.value, truth.error_x, truth.error_y, truth.error_z,
-        e[0] if e else None, e[1] if e else None, cmd.detection is not None,
+        truth.t, decision.state.value, truth.error_x, truth.error_y, truth.error_z,
+        e[0] if e else None, e[1] if e else None, cmd is not None and cmd.detection is not None,
         *truth.p_world_uav, *truth.ugv_ne,
         est.p_world[0] if est else None, est.p_world[1] if est else None,
         *(v if v is not None else (None, None, None)),

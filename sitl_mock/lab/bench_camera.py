@@ -1,6 +1,6 @@
 """Render-time benchmark of the downward camera on one core.
 
-Usage: python -m sitl_mock.bench_camera [n_frames]
+Usage: python -m sitl_mock.lab.bench_camera [n_frames]
 """
 from __future__ import annotations
 

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.config import CompanionConfig, load_config
-from companion.cycle_mission import CycleConfig
-from sitl_mock.harness import LINK_LATENCY_S, PHYSICS_DT_S, AttemptResult, FlightResult, run_flight
-from sitl_mock.scenario import Scenario
+from companion.core.cycle_mission import CycleConfig
+from sitl_mock.lab.harness import LINK_LATENCY_S, PHYSICS_DT_S, AttemptResult, FlightResult, run_flight
+from sitl_mock.sim.scenario import Scenario
 
 SCENARIOS = ("lifelong", "same-start")
 LIFELONG_DEFAULT = (0.5, 0.05)                     # section 4.2.3, nominal conditions

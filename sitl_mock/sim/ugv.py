@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl_mock.frames import wrap_pi
-from sitl_mock.platform import PlatformPose
+from sitl_mock.sim.frames import wrap_pi
+from sitl_mock.sim.platform import PlatformPose
 
 TRAJECTORIES = ("stationary", "linear", "circular", "square", "back_and_forth", "random")
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from companion.mission import State
+from companion.core.mission import Signal, State
 
 REFERENCES = ("takeoff", "tracking")
 
@@ -75,13 +75,13 @@ class CycleMission:
         if state == State.LANDED:
             self._landed_t = t
 
-    def signals(self, t: float) -> frozenset[str]:
+    def signals(self, t: float) -> frozenset[Signal]:
         c = self.config
         if len(self.attempts) >= c.attempts:
             return frozenset()
         if self._state == State.LANDED:
             start = c.first_takeoff_s if self._landed_t is None else self._landed_t + c.rest_s
-            return frozenset({"takeoff"}) if t >= start else frozenset()
+            return frozenset({Signal.TAKEOFF}) if t >= start else frozenset()
         if self._state == State.TRACKING and self._ref_t is not None and t - self._ref_t >= c.land_after_s:
-            return frozenset({"land"})
+            return frozenset({Signal.LAND})
         return frozenset()

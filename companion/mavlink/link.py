@@ -30,19 +30,22 @@ bytes, frames that fail their checksum, unknown messages, non-finite values.
 from __future__ import annotations
 
 import asyncio
-import bisect
 import dataclasses
 import logging
 import math
 import os
-import re
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Generic, TypeVar
 
-import numpy as np
+from companion.mavlink.connection import (DEFAULT_COMPONENT, DEFAULT_CONNECTION, ConnectionSpec, LinkError,
+                                          parse_connection)
+from companion.mavlink.telemetry import (Attitude, Battery, Home, LocalPosition, Rangefinder, TelemetryHistory,
+                                         Vehicle, rangefinder_reading)
+from companion.mavlink.timeline import Timeline
+from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
+from companion.core.pipeline import Telemetry
 
 # mavutil picks its dialect, and so MAVLink 1 or 2, from this variable when it is imported.
 os.environ["MAVLINK20"] = "1"
@@ -50,20 +53,11 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from companion.mission import AutopilotRequest  # noqa: E402
-from companion.pipeline import Telemetry  # noqa: E402
-
 log = logging.getLogger(__name__)
 
-DEFAULT_CONNECTION = "tcp:127.0.0.1:5760"
-DEFAULT_SERIAL_BAUD = 57600
-DEFAULT_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER       # 191
 
-# ArduCopter custom_mode numbers.
-ARDUCOPTER_MODES: dict[str, int] = {
-    "STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17,
-}
-_MODE_NAMES = {number: name for name, number in ARDUCOPTER_MODES.items()}
+# ArduCopter's custom_mode numbers, as pymavlink knows them (the simulator takes them from there too).
+ARDUCOPTER_MODES: dict[str, int] = {name: number for number, name in mavutil.mode_mapping_acm.items()}
 
 # Message rates in Hz of autopilot time; 0 or less turns a message off.
 DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
@@ -110,129 +104,8 @@ _NOT_A_VEHICLE = frozenset({
 _AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
 
 
-class LinkError(Exception):
-    """The MAVLink link failed, or was asked for something it cannot do."""
-
-
 class CommandTimeout(LinkError):
     """A command got no COMMAND_ACK after all its attempts."""
-
-
-# -- connection strings --------------------------------------------------------------
-_FORMS = ("tcp:HOST:PORT, udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT (= udpin), "
-          f"or a serial DEVICE[,BAUD] such as /dev/ttyACM0,921600 (baud {DEFAULT_SERIAL_BAUD} if omitted)")
-_NETWORK_KINDS = {"tcp": "tcp", "udpin": "udpin", "udpout": "udpout", "udp": "udpin"}
-_SERIAL_DEVICE = re.compile(r"(/\S+|COM\d+)", re.IGNORECASE)
-
-
-@dataclass(frozen=True)
-class ConnectionSpec:
-    """Where the autopilot is: kind tcp, udpin, udpout (host, port) or serial (device, baud)."""
-
-    kind: str
-    host: str | None = None
-    port: int | None = None
-    device: str | None = None
-    baud: int | None = None
-
-    def __str__(self) -> str:
-        if self.kind == "serial":
-            return f"{self.device},{self.baud}"
-        return f"{self.kind}:{self.host}:{self.port}"
-
-
-def parse_connection(text: str = DEFAULT_CONNECTION) -> ConnectionSpec:
-    """A --connect string as a ConnectionSpec; LinkError naming the accepted forms if it is not one."""
-    def bad(reason: str) -> LinkError:
-        return LinkError(f"bad connection {text!r} ({reason}): expected {_FORMS}")
-
-    stripped = text.strip()
-    prefix, colon, rest = stripped.partition(":")
-    if colon and prefix.lower() in _NETWORK_KINDS:
-        host, _, port = rest.rpartition(":")
-        if not host or any(c.isspace() or c == ":" for c in host):
-            raise bad("HOST must be a name or an IPv4 address")
-        if not port.isdigit() or not 1 <= int(port) <= 65535:
-            raise bad("port must be 1..65535")
-        return ConnectionSpec(_NETWORK_KINDS[prefix.lower()], host=host, port=int(port))
-    device, comma, baud = stripped.partition(",")
-    if not _SERIAL_DEVICE.fullmatch(device):
-        raise bad("unknown form")
-    if comma and (not baud.isdigit() or int(baud) == 0):
-        raise bad("baud must be a positive integer")
-    return ConnectionSpec("serial", device=device, baud=int(baud) if comma else DEFAULT_SERIAL_BAUD)
-
-
-def _open_transport(spec: ConnectionSpec, system: int, component: int):
-    """The mavutil connection for spec. Blocking (a TCP connect): run it in a thread."""
-    # Another importer may have loaded mavutil before MAVLINK20 was set; this re-selects MAVLink 2.
-    mavutil.set_dialect("ardupilotmega")
-    ids = dict(source_system=system, source_component=component)
-    try:
-        if spec.kind == "tcp":
-            return mavutil.mavtcp(f"{spec.host}:{spec.port}", retries=0, **ids)
-        if spec.kind in ("udpin", "udpout"):
-            return mavutil.mavudp(f"{spec.host}:{spec.port}", input=spec.kind == "udpin", **ids)
-        # The class itself, not mavlink_connection(): that opens an existing regular file as a log,
-        # or runs it if it looks like a program, where we mean a serial port.
-        return mavutil.mavserial(spec.device, baud=spec.baud, **ids)
-    except ImportError:
-        raise LinkError(f"cannot open {spec}: serial ports need pyserial, which is not installed") from None
-    except OSError as exc:
-        raise LinkError(f"cannot open {spec}: {exc.strerror or exc}") from None
-
-
-# -- what the autopilot reports ------------------------------------------------------------
-# Times are autopilot seconds. A message that carries time_boot_ms is stamped with it; one that does
-# not is stamped with its arrival on the timeline, which is None until the timeline has a sample.
-@dataclass(frozen=True)
-class Attitude:
-    t: float
-    roll: float                                   # rad
-    pitch: float
-    yaw: float
-    rates: tuple[float, float, float]             # body roll, pitch, yaw rates, rad/s
-
-
-@dataclass(frozen=True)
-class LocalPosition:
-    t: float
-    p_ned: tuple[float, float, float]             # m, local NED (the world frame)
-    v_ned: tuple[float, float, float]             # m/s
-
-
-@dataclass(frozen=True)
-class Rangefinder:
-    """The downward rangefinder. A reading below the sensor's minimum is kept as the minimum, and is in
-    range: a drone resting on the deck reads its minimum, which means very low, not absent. A reading at
-    or beyond the maximum is not in range: the ground is somewhere further away."""
-
-    t: float
-    distance_m: float
-    in_range: bool
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    t: float | None
-    armed: bool
-    custom_mode: int
-    mode_name: str
-    landed_state: int                             # MAV_LANDED_STATE (EXTENDED_SYS_STATE); 0 undefined
-    system_status: int                            # MAV_STATE
-
-
-@dataclass(frozen=True)
-class Home:
-    t: float | None
-    p_ned: tuple[float, float, float]             # m, local NED; ArduCopter sets it where it arms
-
-
-@dataclass(frozen=True)
-class Battery:
-    t: float | None
-    voltage_v: float | None
-    remaining_pct: float | None
 
 
 @dataclass(frozen=True)
@@ -277,152 +150,6 @@ class LinkCounters:
     autopilot_reboots: int = 0      # the autopilot's clock went back
 
 
-# -- the autopilot's clock -------------------------------------------------------------------
-class Timeline:
-    """The autopilot's clock as a function of the local monotonic clock.
-
-    Every timestamped message gives a sample (local time of arrival, autopilot time). The rate
-    (autopilot seconds per local second: 1 for hardware, about N for a simulator at N x) is the
-    least-squares slope over the last window_s. A message is stamped when it is sent and arrives late
-    by the transport and the event loop, never early, so each sample is a lower bound on the autopilot
-    time at its arrival. The estimate is the tightest bound among the samples of the last
-    envelope_s: max(ap_i + rate * (now - mono_i)). The least-delayed message sets the offset, and a
-    burst of delayed ones (a busy loop) does not drag it back, as a mean offset would.
-    Time going back by more than reboot_backstep_s means the autopilot rebooted, so we start over.
-    """
-
-    def __init__(self, window_s: float = 2.0, envelope_s: float = 0.5, refit_s: float = 0.1,
-                 min_fit_span_s: float = 0.2, reboot_backstep_s: float = 1.0):
-        self.window_s = window_s
-        self.envelope_s = envelope_s
-        self.refit_s = refit_s
-        self.min_fit_span_s = min_fit_span_s
-        self.reboot_backstep_s = reboot_backstep_s
-        self.rate = 1.0                 # until there is a span to fit; kept across a reboot
-        self.fitted = False             # the rate has been fitted at least once
-        self._samples: deque[tuple[float, float]] = deque(maxlen=8192)
-        self._latest_ap_s = -math.inf
-        self._fit_mono_s = -math.inf
-
-    def add(self, mono_s: float, ap_s: float) -> bool:
-        """Take a sample; True if it shows a reboot (the timeline restarted from it)."""
-        rebooted = ap_s < self._latest_ap_s - self.reboot_backstep_s
-        if rebooted:
-            self._samples.clear()
-            self._latest_ap_s = -math.inf
-        self._samples.append((mono_s, ap_s))
-        self._latest_ap_s = max(self._latest_ap_s, ap_s)
-        while self._samples[0][0] < mono_s - self.window_s:
-            self._samples.popleft()
-        if mono_s - self._fit_mono_s >= self.refit_s:
-            self._fit(mono_s)
-        return rebooted
-
-    def at(self, mono_s: float) -> float | None:
-        """Autopilot time at local time mono_s; None before the first sample."""
-        if not self._samples:
-            return None
-        newest = self._samples[-1][0]
-        offset = -math.inf
-        for m, ap in reversed(self._samples):
-            if m < newest - self.envelope_s:
-                break
-            offset = max(offset, ap - self.rate * m)
-        return offset + self.rate * mono_s
-
-    def _fit(self, mono_s: float) -> None:
-        self._fit_mono_s = mono_s
-        if len(self._samples) < 3 or self._samples[-1][0] - self._samples[0][0] < self.min_fit_span_s:
-            return
-        samples = np.asarray(self._samples)
-        dm, dap = samples[:, 0] - samples[:, 0].mean(), samples[:, 1] - samples[:, 1].mean()
-        sxx, sxy = float(dm @ dm), float(dm @ dap)
-        if sxx > 0 and sxy > 0:
-            self.rate = sxy / sxx
-            self.fitted = True
-
-
-# -- short telemetry histories ----------------------------------------------------------------
-S = TypeVar("S", Attitude, LocalPosition, Rangefinder)
-
-
-class History(Generic[S]):
-    """Snapshots of the last span_s of autopilot time, read at any time in that span.
-
-    `at(t)` interpolates between the two snapshots around t (a camera frame falls between attitude
-    samples) and gives the first or last snapshot for a t before or after them: no extrapolation.
-    """
-
-    def __init__(self, span_s: float, interpolate: Callable[[S, S, float], S]):
-        self.span_s = span_s
-        self._interpolate = interpolate
-        self._items: deque[S] = deque()
-
-    @property
-    def latest(self) -> S | None:
-        return self._items[-1] if self._items else None
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def add(self, item: S) -> None:
-        if self._items and item.t <= self._items[-1].t:
-            return                      # a repeat or a late arrival: what we have is as new
-        self._items.append(item)
-        while self._items[0].t < item.t - self.span_s:
-            self._items.popleft()
-
-    def at(self, t: float) -> S | None:
-        if not self._items:
-            return None
-        i = bisect.bisect_left(self._items, t, key=lambda s: s.t)
-        if i == 0:
-            return self._items[0]
-        if i == len(self._items):
-            return self._items[-1]
-        a, b = self._items[i - 1], self._items[i]
-        return self._interpolate(a, b, (t - a.t) / (b.t - a.t))
-
-    def clear(self) -> None:
-        self._items.clear()
-
-
-def nearest_reading(a: Rangefinder, b: Rangefinder, f: float) -> Rangefinder:
-    """Range readings are not interpolated: between the deck and the ground a reading jumps by the deck's
-    height, and a value in between would be neither."""
-    return a if f < 0.5 else b
-
-
-def _lerp(a: float, b: float, f: float) -> float:
-    return a + (b - a) * f
-
-
-def _lerp_angle(a: float, b: float, f: float) -> float:
-    # The short way round: from 179 deg to -179 deg passes 180, not 0.
-    return math.remainder(a + math.remainder(b - a, math.tau) * f, math.tau)
-
-
-def _lerp3(a: tuple[float, ...], b: tuple[float, ...], f: float) -> tuple[float, float, float]:
-    return tuple(_lerp(x, y, f) for x, y in zip(a, b))
-
-
-def interpolate_attitude(a: Attitude, b: Attitude, f: float) -> Attitude:
-    return Attitude(_lerp(a.t, b.t, f), _lerp_angle(a.roll, b.roll, f), _lerp_angle(a.pitch, b.pitch, f),
-                    _lerp_angle(a.yaw, b.yaw, f), _lerp3(a.rates, b.rates, f))
-
-
-def interpolate_position(a: LocalPosition, b: LocalPosition, f: float) -> LocalPosition:
-    return LocalPosition(_lerp(a.t, b.t, f), _lerp3(a.p_ned, b.p_ned, f), _lerp3(a.v_ned, b.v_ned, f))
-
-
-def rangefinder_reading(t: float, current_cm: int, min_cm: int, max_cm: int) -> Rangefinder:
-    """A DISTANCE_SENSOR reading as the core needs it (see Rangefinder)."""
-    # In range or not is decided from the distances alone, not from signal_quality: ArduPilot flags a
-    # reading below the minimum as invalid, and for a drone on the deck that reading is the one we want.
-    d_m, min_m, max_m = current_cm / 100.0, min_cm / 100.0, max_cm / 100.0
-    return Rangefinder(t, min(max(d_m, min_m), max_m), d_m < max_m)
-
-
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -442,6 +169,25 @@ def _battery_voltage_v(msg) -> float | None:
 class _Setpoint:
     values: tuple[float, float, float, float]      # forward, right, down (m/s), yaw rate (rad/s)
     t: float                                       # when the application gave it, autopilot time
+
+
+def _open_transport(spec: ConnectionSpec, system: int, component: int):
+    """The mavutil connection for spec. Blocking (a TCP connect): run it in a thread."""
+    # Another importer may have loaded mavutil before MAVLINK20 was set; this re-selects MAVLink 2.
+    mavutil.set_dialect("ardupilotmega")
+    ids = dict(source_system=system, source_component=component)
+    try:
+        if spec.kind == "tcp":
+            return mavutil.mavtcp(f"{spec.host}:{spec.port}", retries=0, **ids)
+        if spec.kind in ("udpin", "udpout"):
+            return mavutil.mavudp(f"{spec.host}:{spec.port}", input=spec.kind == "udpin", **ids)
+        # The class itself, not mavlink_connection(): that opens an existing regular file as a log,
+        # or runs it if it looks like a program, where we mean a serial port.
+        return mavutil.mavserial(spec.device, baud=spec.baud, **ids)
+    except ImportError:
+        raise LinkError(f"cannot open {spec}: serial ports need pyserial, which is not installed") from None
+    except OSError as exc:
+        raise LinkError(f"cannot open {spec}: {exc.strerror or exc}") from None
 
 
 # -- the link ----------------------------------------------------------------------------------
@@ -466,13 +212,9 @@ class MavlinkLink:
         self.signals: asyncio.Queue[OperatorSignal] = asyncio.Queue()
         self.target: tuple[int, int] | None = None         # the autopilot's (system, component)
         self.autopilot: int | None = None                  # MAV_AUTOPILOT of its heartbeat
-        self.vehicle: Vehicle | None = None
-        self._ranges: History[Rangefinder] = History(history_s, nearest_reading)
-        self.home: Home | None = None
+        self.history = TelemetryHistory(history_s)
         self.battery: Battery | None = None
         self.ekf: EkfStatus | None = None                  # None: the autopilot does not report it
-        self._attitudes: History[Attitude] = History(history_s, interpolate_attitude)
-        self._positions: History[LocalPosition] = History(history_s, interpolate_position)
         self._conn = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closed_reason: str | None = None
@@ -621,33 +363,27 @@ class MavlinkLink:
     # -- telemetry --------------------------------------------------------------------------------
     @property
     def attitude(self) -> Attitude | None:
-        return self._attitudes.latest
+        return self.history.attitudes.latest
 
     @property
     def local_position(self) -> LocalPosition | None:
-        return self._positions.latest
+        return self.history.positions.latest
 
     @property
     def rangefinder(self) -> Rangefinder | None:
-        return self._ranges.latest
+        return self.history.ranges.latest
+
+    @property
+    def vehicle(self) -> Vehicle | None:
+        return self.history.vehicle
+
+    @property
+    def home(self) -> Home | None:
+        return self.history.home
 
     def telemetry_at(self, t: float) -> Telemetry:
-        """Telemetry for the core at time t (a frame's capture time): attitude and position at t, from
-        the history; the rangefinder reading nearest t, its age the time between that reading and t (a
-        late frame keeps the reading of its own moment); state as now."""
-        att, pos = self._attitudes.at(t), self._positions.at(t)
-        rf, veh, home = self._ranges.at(t), self.vehicle, self.home
-        p_local = pos.p_ned if pos is not None else None
-        return Telemetry(
-            roll=att.roll if att else 0.0, pitch=att.pitch if att else 0.0, yaw=att.yaw if att else 0.0,
-            p_local=p_local, v_local=pos.v_ned if pos is not None else None,
-            range_m=rf.distance_m if rf is not None and rf.in_range else None,
-            # Either side of t: a reading just after the frame describes it as well as one just before.
-            range_age_s=abs(t - rf.t) if rf is not None else math.inf,
-            alt_above_home_m=home.p_ned[2] - p_local[2] if home is not None and p_local is not None else None,
-            armed=veh.armed if veh else False, mode=veh.custom_mode if veh else 0,
-            landed_state=veh.landed_state if veh else 0,
-        )
+        """Telemetry for the core at time t (a frame's capture time); see TelemetryHistory.at."""
+        return self.history.at(t)
 
     # -- reading ------------------------------------------------------------------------------------
     def _start_reader(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -737,10 +473,7 @@ class MavlinkLink:
         if self.timeline.add(mono, ap_s):
             # Everything stamped on the old timeline is now meaningless, and home is set anew.
             self.counters.autopilot_reboots += 1
-            self._attitudes.clear()
-            self._positions.clear()
-            self._ranges.clear()
-            self.home = None
+            self.history.clear()
             log.warning("MAVLink %s: the autopilot's clock went back to %.3f s: it rebooted", self.spec, ap_s)
 
     # -- message handlers ------------------------------------------------------------------------
@@ -750,12 +483,12 @@ class MavlinkLink:
             gap_s = (mono - self._heartbeat_mono) * rate
             self.counters.heartbeats_missed += max(round(gap_s / HEARTBEAT_PERIOD_S) - 1, 0)
         self._heartbeat_mono = mono
-        was_armed = self.vehicle is not None and self.vehicle.armed
+        was_armed = self.history.vehicle is not None and self.history.vehicle.armed
         armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        self.vehicle = Vehicle(
+        self.history.vehicle = Vehicle(
             self.timeline.at(mono), armed, msg.custom_mode,
-            _MODE_NAMES.get(msg.custom_mode, f"MODE_{msg.custom_mode}"),
-            self.vehicle.landed_state if self.vehicle is not None else 0, msg.system_status)
+            mavutil.mode_mapping_acm.get(msg.custom_mode, f"MODE_{msg.custom_mode}"),
+            self.history.vehicle.landed_state if self.history.vehicle is not None else 0, msg.system_status)
         if armed and not was_armed:
             self._spawn(self._request_home())
 
@@ -764,25 +497,25 @@ class MavlinkLink:
         if not _finite(*values):
             self.counters.bad_values += 1
             return
-        self._attitudes.add(Attitude(msg.time_boot_ms / 1000.0, *values[:3], values[3:]))
+        self.history.attitudes.add(Attitude(msg.time_boot_ms / 1000.0, *values[:3], values[3:]))
 
     def _on_local_position(self, msg, mono: float) -> None:
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         if not _finite(*values):
             self.counters.bad_values += 1
             return
-        self._positions.add(LocalPosition(msg.time_boot_ms / 1000.0, values[:3], values[3:]))
+        self.history.positions.add(LocalPosition(msg.time_boot_ms / 1000.0, values[:3], values[3:]))
 
     def _on_distance_sensor(self, msg, mono: float) -> None:
         if msg.orientation != mavlink.MAV_SENSOR_ROTATION_PITCH_270:
             self.counters.ignored += 1    # not looking down: not a height
             return
-        self._ranges.add(rangefinder_reading(msg.time_boot_ms / 1000.0, msg.current_distance,
+        self.history.ranges.add(rangefinder_reading(msg.time_boot_ms / 1000.0, msg.current_distance,
                                              msg.min_distance, msg.max_distance))
 
     def _on_extended_sys_state(self, msg, mono: float) -> None:
-        if self.vehicle is not None:
-            self.vehicle = dataclasses.replace(self.vehicle, t=self.timeline.at(mono), landed_state=msg.landed_state)
+        if self.history.vehicle is not None:
+            self.history.vehicle = dataclasses.replace(self.history.vehicle, t=self.timeline.at(mono), landed_state=msg.landed_state)
 
     def _on_sys_status(self, msg, mono: float) -> None:
         voltage_v = msg.voltage_battery / 1000.0 if msg.voltage_battery != _UINT16_UNKNOWN else None
@@ -806,7 +539,7 @@ class MavlinkLink:
         if not _finite(msg.x, msg.y, msg.z):
             self.counters.bad_values += 1
             return
-        self.home = Home(self.timeline.at(mono), (msg.x, msg.y, msg.z))
+        self.history.home = Home(self.timeline.at(mono), (msg.x, msg.y, msg.z))
 
     def _on_command_ack(self, msg, mono: float) -> None:
         if getattr(msg, "target_system", 0) not in (0, self.system_id) or \
@@ -970,15 +703,15 @@ class MavlinkLink:
 
     async def perform(self, request: AutopilotRequest) -> CommandResult:
         """Carry out a request of the core's mission (Command.requests)."""
-        if request.kind == "set_mode":
-            return await self.set_mode(str(request.value))
-        if request.kind == "arm":
+        if isinstance(request, SetMode):
+            return await self.set_mode(request.mode)
+        if isinstance(request, Arm):
             return await self.arm()
-        if request.kind == "disarm":
+        if isinstance(request, Disarm):
             return await self.disarm()
-        if request.kind == "takeoff":
-            return await self.takeoff(float(request.value))
-        raise LinkError(f"perform: unknown request kind {request.kind!r}")
+        if isinstance(request, Takeoff):
+            return await self.takeoff(request.altitude_m)
+        raise LinkError(f"perform: unknown request {request!r}")
 
     async def request_streams(self, rates_hz: Mapping[str, float] | None = None) -> dict[str, CommandResult]:
         """SET_MESSAGE_INTERVAL for each message (name -> Hz of autopilot time; <= 0 turns it off).

@@ -1,6 +1,6 @@
 """Accuracy and speed of the companion's deck detector on rendered frames, per method and centroid mode.
 
-Usage: python -m sitl_mock.bench_detection [n_deck_frames]
+Usage: python -m sitl_mock.lab.bench_detection [n_deck_frames]
 
 Frames (seeded, both ground textures, sensor noise on): heights 0.8-6 m above
 the deck top, roll and pitch within +-10 deg, any yaw of drone and deck, and
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.detection import Detection, DetectionConfig, PlatformDetector
+from companion.core.detection import Detection, DetectionConfig, PlatformDetector
 
 from .camera import GROUND_TEXTURES, CameraConfig, DownwardCamera, GroundDistractor
 from .platform import PlatformConfig, PlatformPose

@@ -6,7 +6,7 @@ separate process, connected over TCP MAVLink and the camera frame stream,
 exactly as it would fly a real autopilot. The companion flies the paper's
 automated cycles (section 4.2.3): take off, track, land signal 10 s after
 takeoff, touchdown, rest 1 s, again. The mock judges every landing by its
-ground truth, as the campaigns do (`sitl_mock.harness`): a landing is on the
+ground truth, as the campaigns do (`sitl_mock.lab.harness`): a landing is on the
 platform when the drone's centre touched down inside the deck's footprint and
 it was still on the deck when it disarmed. One summary line at the end; exit
 status 0 only if the companion finished and every cycle landed on the platform.
@@ -24,11 +24,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sitl_mock.autopilot import Autopilot
-from sitl_mock.harness import ErrorStats, truth_sample
-from sitl_mock.runner import Runner
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import World
+from sitl_mock.sim.autopilot import Autopilot
+from sitl_mock.lab.harness import ErrorStats, truth_sample
+from sitl_mock.wire.runner import Runner
+from sitl_mock.lab.scenarios import load_scenario
+from sitl_mock.sim.world import World
 
 DEFAULT_SPEEDUP = 2.0
 DEFAULT_CYCLES = 3

@@ -13,17 +13,18 @@ import threading
 import time
 from collections.abc import Callable
 
-from sitl_mock.autopilot import Autopilot
-from sitl_mock.camera_feed import CameraFeed
-from sitl_mock.frame_stream import FrameServer
-from sitl_mock.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import World
+from companion import frame_protocol
+from sitl_mock.sim.autopilot import Autopilot
+from sitl_mock.sim.camera_feed import CameraFeed
+from sitl_mock.wire.frame_stream import FrameServer
+from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
+from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.world import World
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PHYSICS_DT_S = 1.0 / 120.0
-DEFAULT_FRAME_PORT = 5600
+DEFAULT_FRAME_PORT = frame_protocol.DEFAULT_PORT
 MAX_LAG_S = 0.25          # wall seconds behind schedule before the loop gives up catching up
 _TIME_EPS_S = 1e-9
 

@@ -1,0 +1,398 @@
+"""The flight service's rules, pure: one object that decides, at each step, what the companion does.
+
+`Supervisor.step` takes what the shell knows at that moment (the telemetry
+paired with the frame, the frame, the health of the link, camera and sensors,
+the operator commands that came in) and returns a `Decision`: the velocity
+setpoint to stream (or none), the requests for the autopilot, the
+acknowledgements of the operator commands with their reasons, and the
+status texts for the ground station. It runs the pipeline itself. The
+flight service (`companion.app`) carries out its decisions over MAVLink; the
+lockstep harness (`sitl_mock.lab.harness`) carries them out on the simulated
+autopilot, so a campaign flies the very rules that fly the drone.
+
+Who is in control: the companion commands the vehicle only between an
+accepted takeoff and the touchdown, and only while the autopilot is in
+GUIDED. Any other mode is the pilot's (or a failsafe's): setpoints stop at
+once and the supervisor waits, suspended, for a new takeoff signal, which
+resumes the mission from the air (re-localizing first). A release, for any
+reason, lasts until that signal: a GUIDED heartbeat that arrives after it is
+stale news, not an invitation.
+
+Safe state: whenever it gives up control in flight for its own reasons (the
+camera stopped, the battery is low with the platform out of view, the service
+is stopping) it asks for `SafetySettings.hold_mode` (BRAKE by default, never
+RTL: ArduCopter's home is where the vehicle armed, and the platform has moved
+on since).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from companion.core.config import CoreConfig, require_positive
+from companion.core.cycle_mission import CycleMission
+from companion.core.mission import LANDED_ON_GROUND, MODE_GUIDED, Signal, State, Transition
+from companion.core.pipeline import Command, Observation, Pipeline, Telemetry, initial_state
+from companion.core.requests import AutopilotRequest, Disarm, SetMode
+
+# Modes the companion may leave the vehicle in when it stops commanding. RTL is not among them: ArduCopter's
+# home is where the vehicle armed, and the platform has moved on since (a real hazard on a moving deck).
+HOLD_MODES = ("BRAKE", "LOITER", "LAND")
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    hold_mode: str = "BRAKE"                  # the safe state: BRAKE, LOITER or LAND (never RTL)
+    camera_hold_after_s: float = 3.0          # no frames for this long in flight: hold and report
+    battery_low_pct: float = 20.0             # at or below: land on the platform if in view, else hold
+    # Before a takeoff: what must be fresh (autopilot seconds).
+    max_heartbeat_age_s: float = 2.0
+    max_position_age_s: float = 0.5           # LOCAL_POSITION_NED: the EKF's world frame
+    max_range_age_s: float = 1.0              # DISTANCE_SENSOR
+    max_frame_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.hold_mode not in HOLD_MODES:
+            raise ValueError(f"hold_mode: {self.hold_mode!r} is not one of {', '.join(HOLD_MODES)} "
+                             "(RTL would fly to where the vehicle armed, not to the platform)")
+        if not 0.0 <= self.battery_low_pct < 100.0:
+            raise ValueError(f"battery_low_pct: must be 0..100, got {self.battery_low_pct}")
+        for name in ("camera_hold_after_s", "max_heartbeat_age_s", "max_position_age_s", "max_range_age_s",
+                     "max_frame_age_s"):
+            require_positive(name, getattr(self, name))
+
+
+# -- what comes in ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OperatorCommand:
+    """An operator's signal as it arrived: from whom, so that its acknowledgement goes back there."""
+
+    signal: Signal
+    source: tuple[int, int] = (255, 190)        # MAVLink system, component
+    command_id: int = 0                          # the MAV_CMD it came as, for the acknowledgement
+
+
+@dataclass(frozen=True)
+class Health:
+    """How fresh the shell's inputs are at this step (autopilot seconds; inf: never seen)."""
+
+    heartbeat_age_s: float = 0.0
+    vehicle_known: bool = True                   # a HEARTBEAT has told armed and mode
+    position_age_s: float = 0.0                  # LOCAL_POSITION_NED
+    ekf_problem: str | None = None               # why the EKF is not healthy, None if it is (or unknown)
+    range_age_s: float = 0.0                     # DISTANCE_SENSOR
+    frame_age_s: float = 0.0                     # since the camera's last frame
+    battery_pct: float | None = None             # remaining, None if not reported
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    t: float                                     # on the autopilot's timeline: the frame's capture time, or now
+    telemetry: Telemetry                         # paired with t (TelemetryHistory.at)
+    health: Health
+    frame: np.ndarray | None = None              # BGR, new since the last step; None: no new frame
+    commands: tuple[OperatorCommand, ...] = ()
+
+
+# -- what goes out ---------------------------------------------------------------------------------
+class AckResult(str, Enum):
+    """MAV_RESULT names of the acknowledgements we give."""
+
+    ACCEPTED = "ACCEPTED"
+    DENIED = "DENIED"
+    TEMPORARILY_REJECTED = "TEMPORARILY_REJECTED"
+
+
+@dataclass(frozen=True)
+class Ack:
+    command: OperatorCommand
+    result: AckResult
+    reason: str = ""
+
+
+class Severity(str, Enum):
+    INFO = "INFO"
+    WARNING = "WARNING"
+
+
+@dataclass(frozen=True)
+class StatusText:
+    severity: Severity
+    text: str
+
+
+@dataclass(frozen=True)
+class Decision:
+    t: float
+    state: State
+    in_control: bool
+    setpoint: tuple[float, float, float, float] | None = None   # level frame fwd, right, down m/s; yaw rate
+    requests: tuple[AutopilotRequest, ...] = ()
+    acks: tuple[Ack, ...] = ()
+    texts: tuple[StatusText, ...] = ()
+    command: Command | None = None               # the pipeline's, when it ran (for logs and reports)
+    transitions: tuple[Transition, ...] = ()
+    error_m: float | None = None                 # horizontal distance the controller acted on
+
+
+class Supervisor:
+    """The service's rules over one pipeline; `cycles` gives the operator signals of the paper's experiments."""
+
+    def __init__(self, config: CoreConfig, safety: SafetySettings, cycles: CycleMission | None = None):
+        self.config = config
+        self.safety = safety
+        self.cycles = cycles
+        self.pipeline = Pipeline(config)
+        self.in_control = False          # between takeoff and touchdown, while GUIDED is ours
+        self.suspended = False           # not ours until a takeoff signal: the pilot's, or released by us
+        self.battery_warned = False      # the low battery has been reported
+        self.battery_acted = False       # ... and acted on while in control (land or hold)
+        self.pending: set[Signal] = set()   # operator signals latched until the mission takes them
+        self._touched_down = False       # LANDED by the mission's own touchdown: its disarm requests go out
+        self._refusal: str | None = None
+        self._last_t = -math.inf
+        self._out: _Outbox = _Outbox()
+
+    @property
+    def state(self) -> State:
+        return self.pipeline.state
+
+    @property
+    def done(self) -> bool:
+        """The cycle mission has flown all its attempts and the vehicle rests disarmed."""
+        return self.cycles is not None and self.cycles.done and self.state == State.LANDED
+
+    # -- life cycle ---------------------------------------------------------------------------------
+    def start(self, t: float, telemetry: Telemetry) -> Decision:
+        """(Re)start on a fresh link: never assume LANDED in the air. In GUIDED nobody else is flying
+        it, so resume (re-localizing); in any other mode wait for a takeoff signal."""
+        state = initial_state(telemetry)
+        self._restart_pipeline(state)
+        self.pending.clear()
+        if state == State.LANDED:
+            self.in_control = self.suspended = False
+        else:
+            ours = telemetry.mode == MODE_GUIDED
+            self.in_control, self.suspended = ours, not ours
+            self._out.say(Severity.WARNING,
+                          f"airborne at start: {'re-localizing' if ours else 'waiting for takeoff signal'}")
+        return self._decision(t, None)
+
+    def link_lost(self, t: float) -> Decision:
+        """The autopilot link is gone: nothing can be sent; stop commanding until start() again."""
+        self.in_control = False
+        return self._decision(t, None)
+
+    def stop(self, t: float, telemetry: Telemetry, why: str) -> Decision:
+        """The service is stopping: in control, hold."""
+        if self.in_control:
+            self._release(telemetry, hold=True, why=why)
+        return self._decision(t, None)
+
+    # -- one step -------------------------------------------------------------------------------------
+    def step(self, x: StepInputs) -> Decision:
+        tel = x.telemetry
+        if self.suspended and not tel.armed:
+            self.suspended = False                  # landed and disarmed while not ours: start afresh
+            self._restart_pipeline(State.LANDED)
+        for command in x.commands:
+            self._answer(command, x)
+        self._check_camera(x)
+        self._check_battery(x)
+        if self.suspended:
+            return self._decision(x.t, None)
+
+        t = max(x.t, self._last_t)
+        self._last_t = t
+        signals = set(self.pending)
+        if self.cycles is not None:
+            signals |= self._cycle_signals(x)
+        before = self.state
+        command = self.pipeline.step(Observation(t, tel, x.frame, signals=frozenset(signals)))
+        if command.state != before:
+            self._touched_down = before == State.LANDING and command.state == State.LANDED
+        if self.cycles is not None:
+            self.cycles.observe(t, command.state)
+        self._consume_signals(command.state)
+        for event in command.events:
+            self._out.say(Severity.INFO, str(event).split(":")[0])
+        if any(not isinstance(e, Transition) for e in command.events):
+            self._out.say(Severity.WARNING, "platform lost: holding at the ceiling")
+
+        if command.state == State.LANDED:
+            self.in_control = False
+        elif not self.in_control and tel.mode == MODE_GUIDED:
+            self.in_control = True
+        elif self.in_control and tel.mode != MODE_GUIDED:
+            self._release(tel, hold=False)
+            self._out.say(Severity.WARNING, f"mode {tel.mode}: pilot has control")
+            return self._decision(t, command)
+        for request in command.requests:
+            # On the ground the core asks to disarm whenever the vehicle is armed; only after its own
+            # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
+            if not isinstance(request, Disarm) or self._touched_down:
+                self._out.requests.append(request)
+        setpoint = None
+        if self.in_control and command.v_level is not None:
+            setpoint = (*command.v_level, command.yaw_rate)
+        return self._decision(t, command, setpoint)
+
+    # -- operator signals ---------------------------------------------------------------------------
+    def _answer(self, command: OperatorCommand, x: StepInputs) -> None:
+        result, why = self._accept(command.signal, x)
+        self._out.acks.append(Ack(command, result, why))
+        if why:
+            severity = Severity.INFO if result == AckResult.ACCEPTED else Severity.WARNING
+            self._out.say(severity, f"{command.signal.value} {result.value.lower()}: {why}")
+
+    def _accept(self, signal: Signal, x: StepInputs) -> tuple[AckResult, str]:
+        state = self.state
+        airborne = initial_state(x.telemetry) != State.LANDED
+        if signal == Signal.TAKEOFF:
+            if self.suspended and not airborne:
+                self.suspended = False              # it came down while not ours: start afresh
+                self._restart_pipeline(State.LANDED)
+                state = self.state
+            problems = self.preflight(x, airborne=self.suspended)
+            if problems:
+                return AckResult.DENIED, "; ".join(problems)
+            if self.suspended:
+                self.suspended = False
+                self.battery_acted = False
+                self._restart_pipeline(State.RELOCALIZING)
+                self._out.requests.append(SetMode(MODE_GUIDED))
+                return AckResult.ACCEPTED, "resuming: re-localizing"
+            if state != State.LANDED:
+                return AckResult.TEMPORARILY_REJECTED, f"already flying ({state.value})"
+            self.pending.add(Signal.TAKEOFF)
+            return AckResult.ACCEPTED, ""
+        if self.suspended:
+            return AckResult.TEMPORARILY_REJECTED, "not in control: send takeoff to resume"
+        if signal == Signal.LAND:
+            if state != State.TRACKING:
+                return AckResult.TEMPORARILY_REJECTED, f"land needs TRACKING, state is {state.value}"
+            self.pending.add(Signal.LAND)
+            return AckResult.ACCEPTED, ""
+        if state != State.LANDING:
+            return AckResult.TEMPORARILY_REJECTED, f"abort needs LANDING, state is {state.value}"
+        self.pending.add(Signal.ABORT)
+        return AckResult.ACCEPTED, ""
+
+    def _consume_signals(self, state: State) -> None:
+        if state != State.LANDED:
+            self.pending.discard(Signal.TAKEOFF)
+        if state != State.TRACKING:
+            self.pending.discard(Signal.LAND)
+        if state != State.LANDING:
+            self.pending.discard(Signal.ABORT)
+
+    def _cycle_signals(self, x: StepInputs) -> set[Signal]:
+        wanted = set(self.cycles.signals(x.t))
+        if Signal.TAKEOFF in wanted:
+            refusal = "; ".join(self.preflight(x)) or None
+            if refusal is not None and refusal != self._refusal:
+                self._out.say(Severity.WARNING, f"takeoff held: {refusal}")
+            self._refusal = refusal
+            if refusal is not None:
+                wanted.discard(Signal.TAKEOFF)
+        return wanted
+
+    def preflight(self, x: StepInputs, airborne: bool = False) -> list[str]:
+        """Why a takeoff (or a resume from the air) must not happen now; empty if it may."""
+        s, h, tel = self.safety, x.health, x.telemetry
+        problems = []
+        if h.heartbeat_age_s > s.max_heartbeat_age_s:
+            problems.append("autopilot heartbeat stale")
+        if not h.vehicle_known:
+            problems.append("autopilot state unknown")
+        elif not airborne and tel.armed and tel.landed_state != LANDED_ON_GROUND:
+            problems.append("vehicle armed and not on the ground")
+        if h.position_age_s > s.max_position_age_s:
+            problems.append("no local position (EKF)")
+        if h.ekf_problem is not None:
+            problems.append(h.ekf_problem)
+        if h.range_age_s > s.max_range_age_s:
+            problems.append("rangefinder silent")
+        if h.frame_age_s > s.max_frame_age_s:
+            problems.append("no camera frames")
+        if h.battery_pct is not None and h.battery_pct <= s.battery_low_pct:
+            problems.append(f"battery low ({h.battery_pct:.0f}%)")
+        return problems
+
+    # -- giving up control ------------------------------------------------------------------------------
+    def _release(self, telemetry: Telemetry, hold: bool, why: str = "") -> None:
+        """Stop commanding until a takeoff signal; with hold, put the autopilot in the safe hold mode."""
+        self.in_control = False
+        self.suspended = True
+        self.pending.clear()
+        if hold:
+            mode = self.safety.hold_mode
+            self._out.say(Severity.WARNING, f"{why}: switching to {mode}")
+            self._out.requests.append(SetMode(mode))
+
+    def _check_camera(self, x: StepInputs) -> None:
+        frozen = x.health.frame_age_s
+        if self.in_control and frozen > self.safety.camera_hold_after_s \
+                and initial_state(x.telemetry) != State.LANDED:
+            self._release(x.telemetry, hold=True, why=f"camera: no frame for {frozen:.1f} s")
+
+    def _check_battery(self, x: StepInputs) -> None:
+        """At or below the threshold: report it once; and each time the companion is in control, act on it
+        once: land on the platform if it is in view, else hold (a landing under way continues)."""
+        pct = x.health.battery_pct
+        if pct is None or pct > self.safety.battery_low_pct:
+            return
+        if not self.battery_warned:
+            self.battery_warned = True
+            if not self.in_control:
+                self._out.say(Severity.WARNING, f"battery low ({pct:.0f}%)")
+        if not self.in_control or self.battery_acted:
+            return
+        state = self.state
+        if state in (State.TAKING_OFF, State.TRACKING) and not self._platform_in_view(x.t):
+            state = State.RELOCALIZING          # out of view: no landing to make
+        if state == State.LANDING:
+            self.battery_acted = True
+            self._out.say(Severity.WARNING, "battery low: landing continues")
+        elif state == State.TRACKING:
+            self.battery_acted = True
+            self._out.say(Severity.WARNING, "battery low: landing on the platform")
+            self.pending.add(Signal.LAND)
+        elif state == State.RELOCALIZING:
+            self.battery_acted = True
+            self._release(x.telemetry, hold=True, why="battery low, platform not in view")
+        # TAKING_OFF with the platform in view: decided once tracking starts.
+
+    def _platform_in_view(self, t: float) -> bool:
+        seen = self.pipeline.mission.m.last_seen_t
+        return seen is not None and t - seen <= self.config.mission.loss_timeout_s
+
+    # -- helpers ------------------------------------------------------------------------------------------
+    def _restart_pipeline(self, state: State) -> None:
+        self.pipeline = Pipeline(self.config, state)
+        self._last_t = -math.inf
+
+    def _decision(self, t: float, command: Command | None,
+                  setpoint: tuple[float, float, float, float] | None = None) -> Decision:
+        out, self._out = self._out, _Outbox()
+        error = None
+        if command is not None and command.error_level is not None and self.in_control:
+            error = float(math.hypot(*command.error_level))
+        transitions = tuple(e for e in command.events if isinstance(e, Transition)) if command else ()
+        return Decision(t, self.state, self.in_control, setpoint, tuple(out.requests), tuple(out.acks),
+                        tuple(out.texts), command, transitions, error)
+
+
+class _Outbox:
+    """What one call has decided so far."""
+
+    def __init__(self):
+        self.requests: list[AutopilotRequest] = []
+        self.acks: list[Ack] = []
+        self.texts: list[StatusText] = []
+
+    def say(self, severity: Severity, text: str) -> None:
+        self.texts.append(StatusText(severity, text))

@@ -1,0 +1,1 @@
+"""The only code that imports pymavlink: connection strings, the autopilot's timeline, telemetry, the link."""

@@ -1,0 +1,1 @@
+"""The simulator on the wire: the MAVLink server, the frame stream and the real-time runner."""
