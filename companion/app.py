@@ -115,6 +115,11 @@ class Service:
         self._flight_open = False
         self._streaming = False
 
+    @property
+    def streaming(self) -> bool:
+        """Setpoints are going out (the supervisor's decision, carried out on the link)."""
+        return self._streaming
+
     # -- life cycle -------------------------------------------------------------------------------------
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
@@ -293,8 +298,9 @@ class Service:
             vehicle_known=link.vehicle is not None,
             position_age_s=now - position.t if position is not None else math.inf,
             ekf_problem=None if ekf is None or ekf.healthy else
-            f"EKF not healthy (flags {ekf.flags:#x}, variance {ekf.worst_variance:.2f})",
+            f"EKF not healthy (flags {ekf.flags:#x}{', variance at failsafe level' if ekf.worst_variance >= 1 else ''})",
             range_age_s=abs(now - rangefinder.t) if rangefinder is not None else math.inf,
+            range_min_m=rangefinder.min_m if rangefinder is not None else 0.0,
             frame_age_s=self.camera.frozen_for_s(now) if self.camera is not None else math.inf,
             battery_pct=battery.remaining_pct if battery is not None else None,
         )
@@ -325,12 +331,11 @@ class Service:
             log.info("operator signal %s from %d/%d: %s%s", c.signal.value, *c.source, ack.result.value,
                      f" ({ack.reason})" if ack.reason else "")
         for change in decision.transitions:
-            log.info("t=%.2f %s", decision.t, change)
             if change.after == State.RELOCALIZING:
                 self.stats.relocalizations += 1
         for text in decision.texts:
-            if text.severity == Severity.WARNING:
-                log.warning("%s", text.text)
+            log.log(logging.WARNING if text.severity == Severity.WARNING else logging.INFO, "t=%.2f %s", decision.t,
+                    text.text)
             self._say(text.severity.value, text.text)
         for request in decision.requests:
             self._perform(link, request)

@@ -286,7 +286,7 @@ def _telemetry_from_json(data: dict) -> Telemetry:
                 raise ValueError(f"{key}: {len(values[key])} components, not 3")
     if "range_age_s" in values and values["range_age_s"] is None:
         values["range_age_s"] = math.inf
-    for key in ("roll", "pitch", "yaw", "range_age_s", "range_m", "alt_above_home_m"):
+    for key in ("roll", "pitch", "yaw", "range_age_s", "range_m", "range_min_m", "alt_above_home_m"):
         if values.get(key) is not None:
             values[key] = float(values[key])
     if "landed_state" in values:

@@ -51,6 +51,13 @@ mission:                        # section 3.1
   landing_error_persist_s: 0.1    # (differs) only an error that lasts 0.1 s (6 frames) aborts: single-frame
                                   # outliers of a clipped deck 0.5 m below the camera aborted landings whose
                                   # true error was 0.21 m (docs/design-notes.md)
+  final_descent: true             # (differs) below the height where the whole deck fits in the view (0.73 m
+                                  # aligned, 0.96 m at 45 deg with this camera), losing sight is expected: fly the
+                                  # deck's estimate down, abort only on evidence (no contact in time, the
+                                  # rangefinder on the ground); on ArduCopter SITL the 0.5 s loss rule climbed off
+                                  # the deck in 7 of 7 contacts
+  final_contact_margin_s: 1.5
+  touchdown_range_m: 0.15         # the rangefinder's height above the skids (0 here) plus a margin
 cycles:                         # section 4.2.3
   attempts: 50
   land_after_s: 10.0

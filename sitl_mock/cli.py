@@ -125,9 +125,19 @@ def build_parser() -> argparse.ArgumentParser:
                       help="simulated seconds per wall second (default 2; the companion runs in real time "
                            "on the autopilot's clock, so it must keep up)")
     demo.add_argument("--cycles", type=_positive_int, default=3, metavar="N", help="attempts (default 3)")
-    demo.add_argument("--config", default="sim", metavar="NAME_OR_YAML",
-                      help="the companion's configuration (default: sim)")
+    demo.add_argument("--config", default=None, metavar="NAME_OR_YAML",
+                      help="the companion's configuration (default: sim; with --ardupilot, ardupilot)")
+    demo.add_argument("--ardupilot", default=None, metavar="BINARY",
+                      help="fly ArduPilot's ArduCopter SITL (this arducopter binary, with its ship as the deck, "
+                           "through `attach`) instead of the mock; copter.parm must lie next to it or in "
+                           "$ARDUPILOT_SITL_PARAMS (config/ardupilot/README.md)")
+    demo.add_argument("--ship-speed", type=_positive_float, default=0.5, metavar="M/S",
+                      help="with --ardupilot: the ship's speed on its 12 m circle (default 0.5)")
     demo.set_defaults(func=cmd_demo)
+    attach = commands.add_parser("attach", add_help=False,
+                                 help="a camera world for a real ArduPilot SITL: frames from its truth, touchdowns "
+                                      "judged (`sitl-mock attach --help`)")
+    attach.set_defaults(func=None)
     add_campaign_parser(commands)
     return parser
 
@@ -238,9 +248,18 @@ def _json_safe(value):
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from sitl_mock.lab.demo import main as demo_main
-
-    return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config)
+    if args.ardupilot is None:
+        from sitl_mock.lab.demo import main as demo_main
+        return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim")
+    from sitl_mock.lab.ardupilot_demo import SitlError, run_ardupilot_demo
+    try:
+        ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",
+                                         echo=lambda text: print(text, flush=True))
+    except SitlError as exc:
+        print(f"{PROG} demo: {exc}", file=sys.stderr)
+        return 2
+    print(summary, flush=True)
+    return 0 if ok else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -249,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     # No subcommand means `run`: `sitl-mock --speedup 5` is `sitl-mock run --speedup 5`.
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv.insert(0, "run")
+    if argv[0] == "attach":                  # its own parser: sitl_mock.wire.attach
+        from sitl_mock.wire.attach import run_attach
+        return run_attach(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format=f"{PROG}: %(message)s")
     return args.func(args)

@@ -114,7 +114,9 @@ def test_pilot_taking_over_stops_the_setpoints_at_once_and_takeoff_resumes(rig):
     take_off(rig)
     assert rig.gcs_set_mode("LOITER").accepted                              # the pilot's ground station
     # The mode comes in the autopilot's 1 Hz HEARTBEAT; in between ArduCopter ignores setpoints outside GUIDED.
-    rig.wait_for(lambda: rig.service.supervisor.suspended, 1.5, "the service notices")
+    rig.wait_for(lambda: rig.service.supervisor.suspended and not rig.service.streaming, 1.5, "the service notices")
+    t_noticed = rig.world.t                  # a setpoint already on its way (relay, socket) lands within 0.2 s
+    rig.wait_for(lambda: rig.world.t > t_noticed + 0.2, 2.0, "the wire drained")
     ignored = rig.autopilot.ignored_setpoints                                # setpoints outside GUIDED
     t0 = rig.world.t
     rig.wait_for(lambda: rig.world.t > t0 + 2.0, 5.0, "2 s in LOITER")

@@ -132,7 +132,7 @@ def test_setpoints_are_ignored_outside_guided():
 def test_guided_velocity_descent_touches_down_armed_then_disarm_is_accepted():
     ap = airborne(make())
     assert ap.command(Disarm()) == MavResult.FAILED       # flying
-    run(ap, 10.0, vel(0.0, 0.0, 0.5))
+    run(ap, 4.0 / 0.5 + ap.config.land_detect_s + 0.5, vel(0.0, 0.0, 0.5))   # 4 m down, then the land detector
     assert ap.landed_state == LandedState.ON_GROUND
     assert ap.armed
     assert ap.command(Disarm()) == MavResult.ACCEPTED

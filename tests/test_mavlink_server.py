@@ -164,8 +164,8 @@ def test_distance_sensor_comes_at_the_sensor_rate_however_fast_it_is_asked_for(g
     assert period_ms == pytest.approx(100.0, abs=5.0)      # the rangefinder's 10 Hz
     assert first.orientation == mav.MAV_SENSOR_ROTATION_PITCH_270
     assert first.type == mav.MAV_DISTANCE_SENSOR_ULTRASOUND
-    assert (first.min_distance, first.max_distance) == (1, 1000)
-    assert 1 <= first.current_distance <= 1000
+    assert (first.min_distance, first.max_distance) == (20, 1000)           # ArduPilot's default minimum
+    assert 0 <= first.current_distance < first.min_distance    # on the deck: below it, as ArduPilot's SITL sends
 
 
 def test_request_data_stream_position_gives_global_position_at_the_origin(gcs):
@@ -350,7 +350,10 @@ def test_guided_flight_takeoff_velocity_timeout_loiter_and_land(gcs):
     # LOITER holds position: guided setpoints are ignored.
     set_mode(gcs, LOITER)
     held = positions(gcs, 2.0, each=lambda m: send_velocity(gcs, 0.5, 0, 0))
-    assert math.hypot(moved(held, "x"), moved(held, "y")) < still_bound_m(held)
+    # It may settle on its hold point, taken from one noisy EKF sample at the switch; following the setpoints
+    # would have moved it 1 m.
+    hold_point_error_m = 5.0 * math.sqrt(2.0) * SensorConfig().ekf_pos_noise_m
+    assert math.hypot(moved(held, "x"), moved(held, "y")) < still_bound_m(held) + hold_point_error_m
 
     assert command(gcs, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     seen = []

@@ -11,7 +11,7 @@ AIR = dict(armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR)
 
 
 def inputs(t, **kw) -> MissionInputs:
-    base = dict(t=t, signals=frozenset(), seen=True, measured_error_m=0.05, height_m=4.0, range_m=4.0,
+    base = dict(t=t, signals=frozenset(), seen=True, measured_error_m=0.05, height_m=4.0, range_m=4.0, range_min_m=0.0,
                 alt_above_home_m=4.0, armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR,
                 v_uav_world=(0.5, 0.0), v_platform_world=(0.5, 0.0))
     base.update(kw)

@@ -214,6 +214,16 @@ class PlatformDetector:
         # Room around a blob's bounding box for the blur and Canny to see its outside.
         self._pad_px = c.blur_kernel_px // 2 + 2
 
+    def red_fraction(self, bgr_frame: np.ndarray) -> float:
+        """The share of the frame in the deck's colour (0..1), on a quarter-size copy: a view that is mostly
+        deck is a deck too close to be detected, not a lost one."""
+        if not _is_bgr8(bgr_frame):
+            return 0.0
+        small = cv2.resize(bgr_frame, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        red = cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
+        return float(cv2.countNonZero(red)) / red.size
+
     def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None) -> Detection | None:
         """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content)."""
         if not _is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):

@@ -132,3 +132,35 @@ def world_to_level(v_world: np.ndarray, yaw: float) -> np.ndarray:
 def tilt_rad(roll: float, pitch: float) -> float:
     """Angle between the body's down axis and the vertical."""
     return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
+
+
+def whole_deck_fits_below_m(camera: CameraModel, deck_size_m: float, yaw_rel_rad: float,
+                            offset_level_m: tuple[float, float] = (0.0, 0.0), roll: float = 0.0, pitch: float = 0.0,
+                            h_max_m: float = 20.0) -> float:
+    """The height above the deck top below which the whole deck no longer fits in the image (section
+    3.3.1's "while the whole platform is in view"): the deck turned by yaw_rel_rad from the UAV's heading,
+    its centre offset_level_m (forward, right) from the UAV's, the UAV at roll and pitch. From the
+    intrinsics, the mounting (its offset moves the deck off the image centre) and the deck's size; lens
+    distortion is left out. inf if it does not fit even at h_max_m."""
+    K = camera.matrix()
+    R_cam_level = camera.rotation_body_cam().T @ rot_level_body(roll, pitch).T
+    mount_level = rot_level_body(roll, pitch) @ np.asarray(camera.mount_body_m, dtype=float)
+    c, s, half = math.cos(yaw_rel_rad), math.sin(yaw_rel_rad), deck_size_m / 2.0
+    corners = np.array([[offset_level_m[0] + c * x - s * y, offset_level_m[1] + s * x + c * y, 0.0]
+                        for x, y in ((half, half), (half, -half), (-half, -half), (-half, half))]) - mount_level
+
+    def fits(h: float) -> bool:
+        p = (corners + np.array([0.0, 0.0, h])) @ R_cam_level.T
+        if np.any(p[:, 2] <= 0):
+            return False
+        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+        v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+        return bool(np.all((u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)))
+
+    if not fits(h_max_m):
+        return math.inf
+    lo, hi = 0.0, h_max_m
+    while hi - lo > 1e-3:                     # bisection: fits() is monotonic in h for a downward camera
+        mid = (lo + hi) / 2.0
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return hi

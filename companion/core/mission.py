@@ -12,12 +12,32 @@ arming and a takeoff, then, once airborne, climbs with velocity setpoints so
 that the horizontal controller follows the platform while climbing, as the
 paper's TAKING_OFF does.
 
-Touchdown: the paper's test (sonar low persistently and the IMU seeing
-acceleration) cannot tell a deck moving at constant speed from the ground.
-This one uses what can: the rangefinder low persistently, the autopilot's
-landed state, and the UAV's ground velocity matching the platform's
-estimated velocity (the deck carries it; the ground would stop it). On
-touchdown it disarms at once, so the drone stays on the deck.
+Final descent (config `final_descent`; the paper has none): below the
+height at which the whole deck still fits in the view (computed by the
+pipeline from the camera and the deck's size and turn), the camera cannot
+keep the deck in sight, so losing sight of it is no longer evidence of
+anything. There the loss rule gives way to a final-descent rule: the
+controller keeps flying the last estimate of the deck (the Kalman filter
+moves it on with its velocity), the UAV descends, and contact is expected
+within the time the descent law takes from that height, plus a margin. A
+view that is mostly deck-coloured counts as seeing the deck. The descent is
+aborted (climb, re-localize) only on evidence: no contact in the expected
+time, or the rangefinder reading the ground instead of the deck.
+
+Contact and touchdown: the paper's test (sonar low persistently and the IMU
+seeing acceleration) cannot tell a deck moving at constant speed from the
+ground, and a real rangefinder cannot read the last centimetres (ArduPilot's
+default minimum is 0.2 m; below it DISTANCE_SENSOR reports "closer than the
+minimum"). Contact is decided from what agrees: the rangefinder at or below
+its minimum or below `touchdown_range_m` (its mounting height above the
+skids plus a margin), persistently, with the vertical speed near zero and the
+UAV's ground velocity matching the deck's estimated velocity (the deck
+carries it; the ground would stop it); or the autopilot's landed state. From
+contact on nothing climbs: the UAV rides the deck (its estimated velocity,
+horizontally) and presses gently down so that the autopilot's land detector
+(about 1 s on ArduCopter, which refuses a MAVLink disarm before it agrees)
+sees the motors at their lower limit. The touchdown is its ON_GROUND; then
+the mission disarms, never forcing it, and the drone rides the deck.
 """
 from __future__ import annotations
 
@@ -59,10 +79,18 @@ class MissionConfig:
     relocalize_ceiling_m: float = 10.0     # stop climbing here, hold and report the platform lost
     takeoff_altitude_m: float = 4.0        # NAV_TAKEOFF altitude above home (the deck)
     airborne_height_m: float = 0.3         # velocity control takes over from NAV_TAKEOFF above this
-    touchdown_range_m: float = 0.15        # rangefinder reading that means "on the deck"
+    touchdown_range_m: float = 0.15        # a reading at or below this (or the sensor's minimum) means "on the deck":
+                                           # the rangefinder's height above the skids plus a margin
     touchdown_persist_s: float = 0.3
-    touchdown_needs_landed_state: bool = True
+    touchdown_needs_landed_state: bool = True   # the touchdown is the autopilot's ON_GROUND after contact
     touchdown_velocity_tol_mps: float = 0.3
+    touchdown_vz_max_mps: float = 0.2      # contact: vertical speed (EKF) near zero
+    touchdown_press_mps: float = 0.6       # after contact, until ON_GROUND: down, so the land detector triggers
+    touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
+    final_descent: bool = False            # the final-descent rule below the whole-deck-in-view height
+    final_contact_margin_s: float = 1.5    # contact expected within the descent law's time plus this
+    final_ground_persist_s: float = 0.1    # the rangefinder on the ground (not the deck) this long: abort
+    deck_fill_fraction: float = 0.5        # a view this much deck-coloured counts as seeing the deck
     request_retry_s: float = 1.0           # repeat an autopilot request that has not taken effect
 
 
@@ -79,6 +107,25 @@ class Transition:
 
 
 @dataclass(frozen=True)
+class FinalDescent:
+    """LANDING went below the height where the whole deck fits in the view: the final-descent rule applies."""
+
+    height_m: float
+    contact_within_s: float
+
+    def __str__(self) -> str:
+        return f"final descent from {self.height_m:.2f} m: contact expected within {self.contact_within_s:.1f} s"
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The UAV is on the deck; the touchdown follows when the autopilot's land detector agrees."""
+
+    def __str__(self) -> str:
+        return "contact: riding the deck until the autopilot reports landed"
+
+
+@dataclass(frozen=True)
 class PlatformLost:
     """RELOCALIZING reached its ceiling without seeing the platform: it holds there."""
 
@@ -86,7 +133,7 @@ class PlatformLost:
         return "platform lost: holding at the re-localization ceiling"
 
 
-Event = Transition | PlatformLost
+Event = Transition | FinalDescent | Contact | PlatformLost
 
 
 @dataclass(frozen=True)
@@ -97,12 +144,16 @@ class MissionInputs:
     measured_error_m: float | None          # horizontal distance to the platform measured in this frame
     height_m: float | None                  # above the deck top
     range_m: float | None                   # fresh rangefinder reading, None if stale/absent
+    range_min_m: float                      # the sensor's minimum: range_m at it means "or closer"
     alt_above_home_m: float | None
     armed: bool
     mode: str                               # the autopilot's mode, by name
     landed_state: int
     v_uav_world: tuple[float, float] | None
     v_platform_world: tuple[float, float] | None
+    vz_uav_mps: float | None = None         # EKF vertical speed, down
+    final_entry_m: float = 0.0              # the whole deck fits in the view above this height
+    on_ground_reading: bool = False         # the rangefinder reads the ground beside the deck, not the deck
 
 
 @dataclass(frozen=True)
@@ -110,6 +161,7 @@ class MissionOutput:
     state: State
     vz_mps: float | None                    # down velocity; None: send no velocity setpoint
     horizontal: bool                        # whether the horizontal controller runs
+    ride: bool = False                      # in contact: fly the deck's velocity, no controller
     requests: tuple[AutopilotRequest, ...] = ()
     events: tuple[Event, ...] = ()
     lost: bool = False
@@ -123,6 +175,9 @@ class _Memory:
     ready_to_land: bool = False            # at nominal height since (re-)acquisition
     lost: bool = False
     last_request: dict[type, float] = field(default_factory=dict)
+    final_deadline: float | None = None    # in the final descent: contact expected by then
+    ground_since: float | None = None      # final descent: the rangefinder on the ground since
+    contact: bool = False                  # LANDING: on the deck, waiting for the autopilot's ON_GROUND
 
 
 class Mission:
@@ -138,6 +193,8 @@ class Mission:
         if state != State.LANDED:
             self.m.low_range_since = None
         self.m.high_error_since = None
+        self.m.final_deadline = self.m.ground_since = None
+        self.m.contact = False
 
     def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
         last = self.m.last_request.get(type(request))
@@ -153,7 +210,7 @@ class Mission:
         requests: list[AutopilotRequest | None] = []
         if x.seen:
             m.last_seen_t = x.t
-        on_deck_range = x.range_m is not None and x.range_m < c.touchdown_range_m
+        on_deck_range = self._low_range(x)
         lost_for = math.inf if m.last_seen_t is None else x.t - m.last_seen_t
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
 
@@ -186,9 +243,11 @@ class Mission:
                 return self._out(-self.control.climb_mps, m.last_seen_t is not None, requests, events)
 
         on_deck = on_deck_range or x.landed_state == LANDED_ON_GROUND    # the camera cannot see the deck it sits on
-        if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck:
+        final = self.state == State.LANDING and self._final_descent(x, events)
+        if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck \
+                and not final:
             self._go(State.RELOCALIZING, events, f"platform not seen for {c.loss_timeout_s:g} s")
-        if self.state == State.LANDING and self._landing_error_too_large(x):
+        if self.state == State.LANDING and not final and self._landing_error_too_large(x):
             self._go(State.RELOCALIZING, events,
                      f"error {x.measured_error_m:.2f} m > {c.landing_error_max_m:g} m below {c.landing_error_below_m:g} m")
 
@@ -218,7 +277,12 @@ class Mission:
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "abort signal")
                 return self._out(-self.control.climb_mps, True, requests, events)
-            if self._touchdown(x):
+            if not m.contact and self._contact(x):
+                m.contact = True
+                events.append(Contact())
+            if m.contact:
+                if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND:
+                    return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
                 self._go(State.LANDED, events, "touchdown")
                 m.last_request.clear()
                 requests.append(self._request(x.t, Disarm()))
@@ -243,16 +307,22 @@ class Mission:
             m.high_error_since = x.t
         return x.t - m.high_error_since >= c.landing_error_persist_s
 
-    def _touchdown(self, x: MissionInputs) -> bool:
+    def _low_range(self, x: MissionInputs) -> bool:
+        """The rangefinder at or below its minimum, or below the touchdown reading."""
+        return x.range_m is not None and x.range_m <= max(self.config.touchdown_range_m, x.range_min_m) + 1e-6
+
+    def _contact(self, x: MissionInputs) -> bool:
+        """On the deck: the rangefinder low persistently, or the autopilot's landed state, while the UAV neither
+        descends nor moves against the deck (on the ground beside it, it would stand still)."""
         c, m = self.config, self.m
-        if x.range_m is None or x.range_m >= c.touchdown_range_m:
+        if not self._low_range(x):
             m.low_range_since = None
-            return False
-        if m.low_range_since is None:
+        elif m.low_range_since is None:
             m.low_range_since = x.t
-        if x.t - m.low_range_since < c.touchdown_persist_s:
+        low = m.low_range_since is not None and x.t - m.low_range_since >= c.touchdown_persist_s
+        if not low and x.landed_state != LANDED_ON_GROUND:
             return False
-        if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND:
+        if x.vz_uav_mps is not None and abs(x.vz_uav_mps) > c.touchdown_vz_max_mps:
             return False
         if x.v_uav_world is not None and x.v_platform_world is not None:
             dv = math.hypot(x.v_uav_world[0] - x.v_platform_world[0], x.v_uav_world[1] - x.v_platform_world[1])
@@ -260,6 +330,36 @@ class Mission:
                 return False
         return True
 
-    def _out(self, vz, horizontal, requests, events) -> MissionOutput:
-        return MissionOutput(self.state, vz, horizontal, tuple(r for r in requests if r is not None),
+    def _final_descent(self, x: MissionInputs, events: list[Event]) -> bool:
+        """In LANDING: whether the final-descent rule applies now (entering it at the entry height); aborts it
+        (to RELOCALIZING) on evidence: no contact in time, or the rangefinder reading the ground."""
+        c, m = self.config, self.m
+        if not c.final_descent or m.contact:
+            return m.contact
+        if m.final_deadline is None:
+            if x.height_m is None or x.height_m > x.final_entry_m:
+                return False
+            within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
+            m.final_deadline = x.t + within
+            events.append(FinalDescent(x.height_m, within))
+        if x.on_ground_reading:
+            m.ground_since = x.t if m.ground_since is None else m.ground_since
+        else:
+            m.ground_since = None
+        if m.ground_since is not None and x.t - m.ground_since >= c.final_ground_persist_s:
+            self._go(State.RELOCALIZING, events, "final descent: the rangefinder reads the ground, not the deck")
+            return False
+        if x.t > m.final_deadline and not self._low_range(x):
+            self._go(State.RELOCALIZING, events, "final descent: no contact in the expected time")
+            return False
+        return True
+
+    def _descent_time_s(self, height_m: float) -> float:
+        """How long the landing law (section 3.3.1) takes from height_m to the deck."""
+        k = self.control
+        slow = max(0.0, height_m - k.descent_switch_m)
+        return slow / k.descent_high_mps + (height_m - slow) / k.descent_low_mps
+
+    def _out(self, vz, horizontal, requests, events, ride: bool = False) -> MissionOutput:
+        return MissionOutput(self.state, vz, horizontal, ride, tuple(r for r in requests if r is not None),
                              tuple(events), self.m.lost)

@@ -15,7 +15,7 @@ import numpy as np
 
 from companion.core.control import HeightAdaptivePI
 from companion.core.detection import Detection, PlatformDetector
-from companion.core.geometry import Geometry, world_to_level
+from companion.core.geometry import Geometry, whole_deck_fits_below_m, world_to_level
 from companion.core.height import HeightEstimate, height_above_deck
 from companion.core.measurement import Measurement, horizontal_error, measure
 from companion.core.mission import LANDED_ON_GROUND, Event, Mission, MissionInputs, Signal, State
@@ -35,6 +35,7 @@ class Telemetry:
     v_local: tuple[float, float, float] | None = None
     range_m: float | None = None                          # DISTANCE_SENSOR, latest reading
     range_age_s: float = math.inf
+    range_min_m: float = 0.0                              # DISTANCE_SENSOR min_distance: range_m at it means "or closer"
     alt_above_home_m: float | None = None                 # home.z - local.z (home is on the deck)
     armed: bool = False
     mode: str = ""                                        # ArduCopter mode name (custom_mode, named)
@@ -93,6 +94,11 @@ class Pipeline:
         self.mission = Mission(config.mission, config.control, state)
         self._t_prev: float | None = None
         self._last_measurement: Measurement | None = None
+        # The final descent's entry height: where the whole deck stops fitting in the view (section 3.3.1),
+        # for the deck as last measured (its turn and offset in the level frame, the UAV's attitude); until
+        # a measurement in LANDING, the deck centred and turned 45 degrees, the highest.
+        self._final_entry_m = whole_deck_fits_below_m(config.camera, config.platform_size_m, math.pi / 4) \
+            if config.mission.final_descent else 0.0
 
     @property
     def state(self) -> State:
@@ -114,6 +120,15 @@ class Pipeline:
             measurement = measure(c.measurement, self.geometry, obs.t, detection, c.platform_size_m,
                                   height.height_m, tel.roll, tel.pitch, tel.yaw, tel.p_local)
         reacquired = self.state == State.RELOCALIZING and detection is not None
+        seen = detection is not None
+        if c.mission.final_descent and self.state == State.LANDING:
+            if measurement is not None and not detection.clipped:
+                self._final_entry_m = whole_deck_fits_below_m(c.camera, c.platform_size_m, _deck_turn_rad(detection),
+                                                              measurement.p_level[:2], tel.roll, tel.pitch)
+            elif detection is not None and detection.clipped and height is not None:
+                self._final_entry_m = max(self._final_entry_m, height.height_m)    # seen not to fit any more
+            elif detection is None and obs.frame is not None:
+                seen = self.detector.red_fraction(obs.frame) >= c.mission.deck_fill_fraction   # the deck fills the view
         if measurement is not None:
             self._last_measurement = measurement
             if c.prediction.enabled and measurement.p_world is not None:
@@ -125,12 +140,15 @@ class Pipeline:
         fresh_range = tel.range_m if tel.range_age_s <= c.height.rangefinder_max_age_s else None
         v_platform = estimate.v_world if estimate is not None else None
         out = self.mission.step(MissionInputs(
-            t=obs.t, signals=obs.signals, seen=detection is not None,
+            t=obs.t, signals=obs.signals, seen=seen,
             measured_error_m=horizontal_error(measurement.p_level) if measurement is not None else None,
-            height_m=height.height_m if height else None, range_m=fresh_range,
+            height_m=height.height_m if height else None, range_m=fresh_range, range_min_m=tel.range_min_m,
             alt_above_home_m=tel.alt_above_home_m, armed=tel.armed, mode=tel.mode,
             landed_state=tel.landed_state,
             v_uav_world=tel.v_local[:2] if tel.v_local is not None else None, v_platform_world=v_platform,
+            vz_uav_mps=tel.v_local[2] if tel.v_local is not None else None,
+            final_entry_m=self._final_entry_m,
+            on_ground_reading=height is not None and height.source == "ground",
         ))
 
         error = self._target_error(estimate, tel) if out.horizontal else None
@@ -139,7 +157,11 @@ class Pipeline:
         v_level = None
         if out.vz_mps is not None:
             fwd = right = 0.0
-            if error is not None:
+            if out.ride:
+                if v_platform is not None:       # riding the deck: its velocity, in the level frame
+                    fwd, right, _ = world_to_level(np.array([v_platform[0], v_platform[1], 0.0]), tel.yaw)
+                    fwd, right = float(fwd), float(right)
+            elif error is not None:
                 z = height.height_m if height else c.control.tracking_height_m
                 fwd, right = self.controller.step(error, z, dt)
             v_level = (fwd, right, out.vz_mps)
@@ -156,3 +178,10 @@ class Pipeline:
         if m is None or m.t < self._t_prev - self.config.mission.loss_timeout_s:
             return None
         return m.p_level[0], m.p_level[1]
+
+
+def _deck_turn_rad(detection: Detection) -> float:
+    """How far the deck's square is turned in the image, 0..pi/2 (its first side's direction): a square
+    looks the same turned by a quarter, and the image's axes are the body's for a downward camera."""
+    (u0, v0), (u1, v1) = detection.corners_px[0], detection.corners_px[1]
+    return math.atan2(v1 - v0, u1 - u0) % (math.pi / 2)

@@ -34,7 +34,7 @@ import numpy as np
 
 from companion.core.config import CoreConfig, require_positive
 from companion.core.cycle_mission import CycleMission
-from companion.core.mission import LANDED_ON_GROUND, MODE_GUIDED, Signal, State, Transition
+from companion.core.mission import LANDED_ON_GROUND, MODE_GUIDED, PlatformLost, Signal, State, Transition
 from companion.core.pipeline import Command, Observation, Pipeline, Telemetry, initial_state
 from companion.core.requests import AutopilotRequest, Disarm, SetMode
 
@@ -84,6 +84,7 @@ class Health:
     position_age_s: float = 0.0                  # LOCAL_POSITION_NED
     ekf_problem: str | None = None               # why the EKF is not healthy, None if it is (or unknown)
     range_age_s: float = 0.0                     # DISTANCE_SENSOR
+    range_min_m: float = 0.0                     # its min_distance: it cannot read closer than this
     frame_age_s: float = 0.0                     # since the camera's last frame
     battery_pct: float | None = None             # remaining, None if not reported
 
@@ -218,9 +219,7 @@ class Supervisor:
             self.cycles.observe(t, command.state)
         self._consume_signals(command.state)
         for event in command.events:
-            self._out.say(Severity.INFO, str(event).split(":")[0])
-        if any(not isinstance(e, Transition) for e in command.events):
-            self._out.say(Severity.WARNING, "platform lost: holding at the ceiling")
+            self._out.say(Severity.WARNING if isinstance(event, PlatformLost) else Severity.INFO, str(event))
 
         if command.state == State.LANDED:
             self.in_control = False
@@ -316,6 +315,9 @@ class Supervisor:
             problems.append(h.ekf_problem)
         if h.range_age_s > s.max_range_age_s:
             problems.append("rangefinder silent")
+        elif h.range_min_m > self.config.mission.touchdown_range_max_m:
+            problems.append(f"rangefinder reads nothing below {h.range_min_m:.2f} m: cannot tell the touchdown "
+                            f"(at most {self.config.mission.touchdown_range_max_m:.2f} m)")
         if h.frame_age_s > s.max_frame_age_s:
             problems.append("no camera frames")
         if h.battery_pct is not None and h.battery_pct <= s.battery_low_pct:

@@ -37,13 +37,15 @@ class LocalPosition:
 
 @dataclass(frozen=True)
 class Rangefinder:
-    """The downward rangefinder. A reading below the sensor's minimum is kept as the minimum, and is in
-    range: a drone resting on the deck reads its minimum, which means very low, not absent. A reading at
-    or beyond the maximum is not in range: the ground is somewhere further away."""
+    """The downward rangefinder. A reading below the sensor's minimum (DISTANCE_SENSOR min_distance) is
+    kept as the minimum, and is in range: "closer than the minimum" means very low, not absent (a drone
+    resting on the deck reads below it: ArduPilot's SITL reports 0 there). A reading at or beyond the
+    maximum is not in range: the ground is somewhere further away."""
 
     t: float
     distance_m: float
     in_range: bool
+    min_m: float = 0.0                            # the sensor's minimum distance
 
 
 @dataclass(frozen=True)
@@ -146,7 +148,7 @@ def rangefinder_reading(t: float, current_cm: int, min_cm: int, max_cm: int) -> 
     # In range or not is decided from the distances alone, not from signal_quality: ArduPilot flags a
     # reading below the minimum as invalid, and for a drone on the deck that reading is the one we want.
     d_m, min_m, max_m = current_cm / 100.0, min_cm / 100.0, max_cm / 100.0
-    return Rangefinder(t, min(max(d_m, min_m), max_m), d_m < max_m)
+    return Rangefinder(t, min(max(d_m, min_m), max_m), d_m < max_m, min_m)
 
 
 
@@ -180,6 +182,7 @@ class TelemetryHistory:
             range_m=rf.distance_m if rf is not None and rf.in_range else None,
             # Either side of t: a reading just after the frame describes it as well as one just before.
             range_age_s=abs(t - rf.t) if rf is not None else math.inf,
+            range_min_m=rf.min_m if rf is not None else 0.0,
             alt_above_home_m=home.p_ned[2] - p_local[2] if home is not None and p_local is not None else None,
             armed=veh.armed if veh else False, mode=veh.mode_name if veh else "",
             landed_state=veh.landed_state if veh else 0,

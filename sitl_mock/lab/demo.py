@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sitl_mock.sim.autopilot import Autopilot
-from sitl_mock.lab.harness import ErrorStats, truth_sample
+from sitl_mock.lab.harness import truth_sample
+from sitl_mock.sim.tracking_error import ErrorStats
 from sitl_mock.wire.runner import Runner
 from sitl_mock.lab.scenarios import load_scenario
 from sitl_mock.sim.world import World
@@ -103,7 +104,7 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     mission = None
     try:
         proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        reader = _Relay(proc, echo)
+        reader = OutputRelay(proc, echo)
         try:
             code = proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -130,7 +131,7 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     return ok, summary
 
 
-class _Relay(threading.Thread):
+class OutputRelay(threading.Thread):
     """The companion's output, echoed indented; its mission line kept."""
 
     def __init__(self, proc: subprocess.Popen, echo):

@@ -39,6 +39,7 @@ from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Au
                                  Mode, PositionTarget, Request, SetMode, Takeoff)
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.tracking_error import ErrorStats
 from sitl_mock.sim.world import World
 
 PHYSICS_DT_S = 1.0 / 120.0
@@ -76,33 +77,6 @@ def truth_sample(world: World) -> TruthSample:
     return TruthSample(world.t, c * dn + sn * de, -sn * dn + c * de, -d.height_m - float(s.p_world[2]),
                        world.contact is None, (float(s.p_world[0]), float(s.p_world[1]), float(s.p_world[2])),
                        (d.north, d.east))
-
-
-@dataclass
-class ErrorStats:
-    """Absolute horizontal errors of the airborne samples."""
-
-    n: int = 0
-    sum_abs_x: float = 0.0
-    sum_abs_y: float = 0.0
-    max_abs_x: float = 0.0
-    max_abs_y: float = 0.0
-
-    def add(self, x: float, y: float) -> None:
-        self.n += 1
-        x, y = abs(float(x)), abs(float(y))
-        self.sum_abs_x += x
-        self.sum_abs_y += y
-        self.max_abs_x = max(self.max_abs_x, x)
-        self.max_abs_y = max(self.max_abs_y, y)
-
-    @property
-    def mae_x(self) -> float:
-        return self.sum_abs_x / self.n if self.n else math.nan
-
-    @property
-    def mae_y(self) -> float:
-        return self.sum_abs_y / self.n if self.n else math.nan
 
 
 # -- what the companion receives -----------------------------------------------------------
@@ -158,6 +132,7 @@ class TelemetryLink:
             heartbeat_age_s=0.0, vehicle_known=True,
             position_age_s=t - pos.t if pos is not None else math.inf,
             range_age_s=abs(t - rng.t) if rng is not None else math.inf,
+            range_min_m=rng.min_m if rng is not None else 0.0,
             frame_age_s=frame_age_s,
             battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )

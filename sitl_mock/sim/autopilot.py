@@ -126,7 +126,7 @@ class AutopilotConfig:
     rtl_climb_mps: float = 2.5           # WPNAV_SPEED_UP
     wp_speed_mps: float = 5.0            # WPNAV_SPEED (the airframe limits it further)
     disarm_delay_s: float = 10.0         # DISARM_DELAY
-    land_detect_s: float = 1.0           # ArduCopter's land detector trigger time
+    land_detect_s: float = 1.75          # contact to ON_GROUND: ArduCopter SITL, 3 of 3 landings (config/ardupilot/README.md)
     pos_gain_per_s: float = 1.0          # position-hold P gain
     yaw_gain_per_s: float = 2.0
 

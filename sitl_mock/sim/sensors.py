@@ -18,7 +18,10 @@ from sitl_mock.sim.vehicle import GRAVITY_MPS2, VehicleState
 @dataclass(frozen=True)
 class SensorConfig:
     rangefinder_rate_hz: float = 10.0
-    rangefinder_min_m: float = 0.01
+    # ArduPilot's default RNGFND1_MIN, and many lidars': the last centimetres cannot be measured. Below it
+    # DISTANCE_SENSOR carries what ArduPilot's SITL sends: the distance itself (0 on the deck) under min_distance.
+    rangefinder_min_m: float = 0.2
+    rangefinder_mount_m: float = 0.0        # the sensor's height above the skids (SITL's reads 0 on the deck)
     rangefinder_max_m: float = 10.0
     rangefinder_noise_m: float = 0.02
     imu_rate_hz: float = 50.0
@@ -37,8 +40,8 @@ class SensorConfig:
 @dataclass(frozen=True)
 class RangeReading:
     t: float
-    distance_m: float          # along the beam; clamped to the sensor's range
-    in_range: bool
+    distance_m: float          # along the beam, >= 0; clamped to the maximum, not to the minimum
+    in_range: bool             # between the minimum and the maximum
     on_deck: bool              # ground truth of what the beam hit (not sent on the wire)
 
 
@@ -127,9 +130,9 @@ class Sensors:
                     on_deck, dist = True, s
             if not on_deck:
                 dist = max(0.0, -v.p_world[2]) / d_world[2]
-        dist += c.rangefinder_noise_m * self.rng.standard_normal()
+        dist = max(0.0, dist + c.rangefinder_mount_m + c.rangefinder_noise_m * self.rng.standard_normal())
         in_range = c.rangefinder_min_m <= dist <= c.rangefinder_max_m
-        return RangeReading(t, min(max(dist, c.rangefinder_min_m), c.rangefinder_max_m), in_range, on_deck)
+        return RangeReading(t, min(dist, c.rangefinder_max_m), in_range, on_deck)
 
     def _sample_imu_attitude_ekf(self, t: float, period: float, v: VehicleState) -> None:
         c, rng = self.config, self.rng

@@ -736,8 +736,9 @@ class MavlinkServer:
             return None
         client.last_range_t = r.t
         cfg = self.autopilot.world.config.sensors
-        # signal_quality as ArduPilot maps it: 0 "unknown" for a good reading, 1 "invalid" out of range.
-        quality = 0 if r.in_range else 1
+        # As ArduPilot's SITL sends it: signal_quality 0 ("unknown") always, and below min_distance the distance
+        # itself (0 on the deck); the receiver tells "too close" from min_distance.
+        quality = 0
         return self._mav.distance_sensor_encode(
             self._time_boot_ms, round(cfg.rangefinder_min_m * 100.0), round(cfg.rangefinder_max_m * 100.0),
             _clamp(round(r.distance_m * 100.0), 0, 65535), mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,

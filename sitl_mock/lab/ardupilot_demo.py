@@ -1,0 +1,150 @@
+"""`sitl-mock demo --ardupilot BINARY`: the companion flies N cycles on ArduPilot's own ArduCopter SITL.
+
+The real autopilot replaces the mock: this starts the `arducopter` binary
+with its ship simulation (the moving deck, `config/ardupilot/`), the
+companion (`companion run --mission cycles`, a process of its own on the
+SITL's first port, 5760) and `sitl_mock.wire.attach` (the camera world, on
+5763), which renders the downward camera from the SITL's truth and judges
+every touchdown. The summary line is the mock demo's: landings on the deck
+(touchdown on it, disarmed, carried away by it), touchdown error, tracking
+MAE (from the SITL's truth, while airborne).
+
+The SITL is not part of the README's commands: a fresh machine has no
+binary. Build one as ../shared/ARDUPILOT_SITL.md says; copter.parm (the
+SITL's default parameters, from the ArduPilot tree) must lie next to the
+binary, in ../run/ beside its folder, or in $ARDUPILOT_SITL_PARAMS.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sitl_mock.lab.demo import OutputRelay
+from sitl_mock.wire.attach import Attach
+
+REPO = Path(__file__).resolve().parents[2]
+PARAMS_DIR = REPO / "config" / "ardupilot"
+SITL_PORTS = (5760, 5762, 5763)
+BOOT_S = 120.0             # EKF origin about 40 s after start, arming after it (config/ardupilot/README.md)
+RIDE_JUDGED_S = 8.0
+CYCLE_S = 45.0             # takeoff, 10 s of tracking, landing, rest: about 30 s; generous
+
+
+class SitlError(RuntimeError):
+    """The SITL cannot be started here (no binary, no copter.parm, ports taken)."""
+
+
+def copter_parm(binary: Path) -> Path:
+    """ArduPilot's default copter parameters for this binary: next to it, in ../run/, or $ARDUPILOT_SITL_PARAMS."""
+    places = [Path(os.environ["ARDUPILOT_SITL_PARAMS"])] if os.environ.get("ARDUPILOT_SITL_PARAMS") else []
+    places += [binary.parent, binary.parent.parent / "run"]
+    for place in places:
+        if (place / "copter.parm").is_file():
+            return place / "copter.parm"
+    raise SitlError(f"no copter.parm in {', '.join(map(str, places))} (copy Tools/autotest/default_params/"
+                    "copter.parm from the ArduPilot tree)")
+
+
+def ports_free(ports=SITL_PORTS) -> bool:
+    for port in ports:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+class ArduCopterSitl:
+    """One `arducopter` process in a folder of its own, with the ship at ship_speed_mps."""
+
+    def __init__(self, binary: Path | str, ship_speed_mps: float = 0.5, speedup: float = 1.0):
+        self.binary = Path(binary)
+        if not (self.binary.is_file() and os.access(self.binary, os.X_OK)):
+            raise SitlError(f"{self.binary}: not an executable arducopter binary")
+        if not ports_free():
+            raise SitlError(f"TCP ports {', '.join(map(str, SITL_PORTS))} are in use (another SITL running?)")
+        self.speedup = speedup
+        self._dir = tempfile.TemporaryDirectory(prefix="arducopter-sitl-")
+        folder = Path(self._dir.name)
+        shutil.copy(copter_parm(self.binary), folder / "copter.parm")
+        for name in ("rangefinder.parm", "ship.parm"):
+            shutil.copy(PARAMS_DIR / name, folder / name)
+        (folder / "speed.parm").write_text(f"SIM_SHIP_SPEED {ship_speed_mps:g}\n")
+        self.log = open(folder / "sitl.log", "w")
+        self.proc = subprocess.Popen(
+            [str(self.binary), "--model", "+", "--speedup", f"{speedup:g}", "-I0", "-w", "--home", "40.0,-3.0,600,0",
+             "--defaults", "copter.parm,rangefinder.parm,ship.parm,speed.parm"],
+            cwd=folder, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+        self._dir.cleanup()
+
+
+def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: float = 0.5, config: str = "ardupilot",
+                       echo=print, timeout_s: float | None = None) -> tuple[bool, str]:
+    """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line)."""
+    wall0 = time.monotonic()
+    sitl = ArduCopterSitl(binary, ship_speed_mps)
+    attach = proc = None
+    log_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-")
+    try:
+        time.sleep(0.5)
+        attach_port = 0
+        command = [sys.executable, "-m", "companion.cli", "run", "--connect", "tcp:127.0.0.1:5760", "--config", config,
+                   "--mission", "cycles", "--cycles", str(cycles), "--log-dir", log_dir.name]
+        echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a 12 m circle")
+        attach = Attach(frame_port=attach_port, printer=lambda line: echo("attach: " + line))
+        host, port = attach.frame_address
+        command += ["--camera", f"sim:{host}:{port}"]
+        echo("sitl-mock demo: starting " + " ".join(command[2:]))
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        relay = OutputRelay(proc, echo)
+        attach.start()                       # 5763 opens once the companion is on 5760
+        budget = timeout_s if timeout_s is not None else BOOT_S + CYCLE_S * cycles
+        try:
+            code = proc.wait(budget)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            code = proc.wait(15)
+            echo(f"sitl-mock demo: the companion did not finish within {budget:g} s")
+        relay.join(2.0)
+        deadline = time.monotonic() + RIDE_JUDGED_S     # the last landing's ride is judged 5 s after its disarm
+        while any(td.outcome == "pending" for td in attach.touchdowns) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        attach.stop()
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        if attach is not None:
+            attach.close()
+        sitl.stop()
+        log_dir.cleanup()
+    tds = attach.touchdowns
+    landed = [td for td in tds if td.on_deck and td.t_disarm_s is not None and td.rode_away]
+    errors = [td.error_m for td in landed]
+    reloc = relay.mission.group(3) if relay.mission else "?"
+    e = attach.errors
+    td = f"touchdown error mean {sum(errors) / len(errors):.3f} m max {max(errors):.3f} m" if errors else \
+        "no landing on the deck"
+    ok = code == 0 and len(landed) == cycles
+    summary = (f"demo {'OK' if ok else 'FAILED'} (ArduCopter SITL, ship {ship_speed_mps:g} m/s): {len(landed)}/{cycles} "
+               f"landed on the platform ({len(tds)} contacts), {reloc} re-localizations, MAE x {e.mae_x:.3f} m "
+               f"y {e.mae_y:.3f} m, {td}; {time.monotonic() - wall0:.0f} s; companion exit {code}")
+    return ok, summary

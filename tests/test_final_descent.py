@@ -1,0 +1,162 @@
+"""The last metre: the final-descent rule, contact and touchdown from real sensors (rangefinder minima,
+mounting offsets, the autopilot's late land detector), and a closed loop on the mock with those limits."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import load_config
+from companion.core.control import ControlConfig
+from companion.core.geometry import CameraModel, whole_deck_fits_below_m
+from companion.core.mission import (LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Contact, FinalDescent, Mission,
+                                    MissionConfig, MissionInputs, State)
+from companion.core.pipeline import Observation, Pipeline, Telemetry
+from companion.core.requests import Disarm
+from companion.core.supervisor import Health, StepInputs, Supervisor
+from companion.core.cycle_mission import CycleConfig
+from sitl_mock.lab.harness import LockstepFlight
+from sitl_mock.sim.scenario import Scenario
+
+CONTROL = ControlConfig()
+FINAL = MissionConfig(final_descent=True, touchdown_needs_landed_state=True)
+ENTRY_M = 0.73
+DT = 1.0 / 60.0
+
+
+def landing(config: MissionConfig = FINAL) -> Mission:
+    m = Mission(config, CONTROL, State.LANDING)
+    m.m.last_seen_t = 0.0
+    return m
+
+
+def step(m: Mission, t: float, height_m: float, seen: bool = False, range_m: float | None = None,
+         range_min_m: float = 0.2, vz: float = 0.5, landed_state: int = LANDED_IN_AIR, ground: bool = False):
+    reading = max(height_m, range_min_m) if range_m is None else range_m
+    return m.step(MissionInputs(
+        t=t, signals=frozenset(), seen=seen, measured_error_m=0.05 if seen else None, height_m=max(height_m, 0.0),
+        range_m=reading, range_min_m=range_min_m, alt_above_home_m=height_m, armed=True, mode=MODE_GUIDED,
+        landed_state=landed_state, v_uav_world=(0.5, 0.0), v_platform_world=(0.5, 0.0), vz_uav_mps=vz,
+        final_entry_m=ENTRY_M, on_ground_reading=ground))
+
+
+def test_the_entry_height_is_where_the_whole_deck_stops_fitting_in_the_view():
+    camera = CameraModel()                    # 640x480, 100 deg horizontal, 0.15 m forward of the body origin
+    aligned, turned = whole_deck_fits_below_m(camera, 1.0, 0.0), whole_deck_fits_below_m(camera, 1.0, math.pi / 4)
+    assert aligned == pytest.approx(0.73, abs=0.005) and turned == pytest.approx(0.96, abs=0.005)
+    # Just above it the corners are inside the image, just below one is out: checked by projecting them.
+    assert whole_deck_fits_below_m(camera, 2.0, 0.0) == pytest.approx(2 * aligned - 0.15 / math.tan(
+        math.atan(240 / (320 / math.tan(math.radians(50))))), abs=0.01)
+
+
+def test_below_the_entry_height_losing_sight_of_the_deck_is_not_a_reason_to_climb():
+    m = landing()
+    t = 0.0
+    for h in np.arange(1.2, ENTRY_M, -0.3 * DT):           # seen while the whole deck is in view
+        t += DT
+        step(m, t, h, seen=True, vz=0.3)
+    events = []
+    for k in range(int(0.8 / DT)):                          # 0.8 s unseen, descending: past the 0.5 s loss rule
+        t += DT
+        out = step(m, t, ENTRY_M - 0.5 * k * DT)
+        events += out.events
+        assert out.state == State.LANDING and out.vz_mps > 0
+    assert any(isinstance(e, FinalDescent) for e in events)
+    assert t - m.m.last_seen_t > MissionConfig().loss_timeout_s
+
+
+def test_the_paper_keeps_its_half_second_loss_rule_down_to_the_deck():
+    m = landing(MissionConfig())
+    step(m, 0.0, 0.6, seen=True)
+    assert step(m, 0.6, 0.3).state == State.RELOCALIZING
+
+
+@pytest.mark.parametrize("range_min_m", [0.0, 0.1, 0.2, 0.3])
+@pytest.mark.parametrize("mount_m", [0.0, 0.05, 0.1])
+def test_contact_with_rangefinder_minima_and_mounting_offsets_then_touchdown_at_on_ground(range_min_m, mount_m):
+    m = landing(dataclasses.replace(FINAL, touchdown_range_m=mount_m + 0.1))
+    t, h = 0.0, 0.6
+    while h > 0:                                            # descending at 0.5 m/s: no contact yet
+        t += DT
+        out = step(m, t, h, range_m=max(h + mount_m, range_min_m), range_min_m=range_min_m)
+        assert out.state == State.LANDING and not any(isinstance(e, Contact) for e in out.events)
+        h -= 0.5 * DT
+    on_deck = max(mount_m, range_min_m)                     # what the sensor reports resting on the deck
+    contact_t = None
+    for k in range(int(1.75 / DT)):                         # ArduCopter's land detector: about 1.75 s
+        t += DT
+        out = step(m, t, 0.0, range_m=on_deck, range_min_m=range_min_m, vz=0.0)
+        assert out.state == State.LANDING and out.vz_mps >= 0      # never a climb off the deck
+        if any(isinstance(e, Contact) for e in out.events):
+            contact_t = t
+        if contact_t is not None:
+            assert out.ride and out.vz_mps == FINAL.touchdown_press_mps and not out.requests
+    assert contact_t is not None and contact_t - (t - 1.75) <= FINAL.touchdown_persist_s + 2 * DT
+    out = step(m, t + DT, 0.0, range_m=on_deck, range_min_m=range_min_m, vz=0.0, landed_state=LANDED_ON_GROUND)
+    assert out.state == State.LANDED and Disarm() in out.requests
+
+
+def test_no_contact_in_the_expected_time_aborts_the_final_descent():
+    m = landing()
+    out = step(m, 0.0, ENTRY_M - 0.01)
+    (final,) = [e for e in out.events if isinstance(e, FinalDescent)]
+    t, events = 0.0, []
+    while t < final.contact_within_s + DT:                  # held up (say on a post), never reaching the deck
+        t += DT
+        out = step(m, t, 0.5, vz=0.0)
+        events += out.events
+        assert (out.state == State.LANDING) == (t <= final.contact_within_s)
+    assert out.state == State.RELOCALIZING and out.vz_mps < 0
+    assert "no contact" in str(events[-1])
+
+
+def test_a_reading_that_jumps_to_the_ground_aborts_the_final_descent():
+    m = landing()
+    step(m, 0.0, ENTRY_M - 0.01)
+    assert step(m, DT, 0.6, ground=True).state == State.LANDING          # one reading is not yet evidence
+    out = step(m, DT + FINAL.final_ground_persist_s, 0.6, ground=True)
+    assert out.state == State.RELOCALIZING and "ground" in str(out.events[-1])
+
+
+def test_a_view_that_is_mostly_deck_counts_as_seeing_it():
+    config = load_config("default")
+    pipeline = Pipeline(config, State.LANDING)
+    red = np.zeros((480, 640, 3), np.uint8)
+    red[:] = (30, 30, 200)                                   # BGR: the deck's red, filling the view
+    tel = Telemetry(p_local=(0.0, 0.0, -0.5), v_local=(0.0, 0.0, 0.3), range_m=0.5, range_age_s=0.0,
+                    alt_above_home_m=0.5, armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR)
+    command = pipeline.step(Observation(1.0, tel, red))
+    assert command.detection is None and pipeline.mission.m.last_seen_t == 1.0
+    grass = np.zeros_like(red)
+    grass[:] = (40, 120, 40)
+    pipeline.step(Observation(1.1, tel, grass))
+    assert pipeline.mission.m.last_seen_t == 1.0
+
+
+def test_preflight_refuses_a_rangefinder_that_cannot_read_the_touchdown():
+    config = load_config("default")
+    s = Supervisor(config, config.service.safety)
+    ground = Telemetry(p_local=(0.0, 0.0, 0.0), range_m=0.5, alt_above_home_m=0.0, landed_state=LANDED_ON_GROUND)
+    for range_min_m in (0.0, 0.2, 0.3):
+        assert s.preflight(StepInputs(0.0, ground, Health(range_min_m=range_min_m))) == []
+    (problem,) = s.preflight(StepInputs(0.0, ground, Health(range_min_m=0.5)))
+    assert "cannot tell the touchdown" in problem
+
+
+def test_closed_loop_with_a_real_rangefinder_minimum_lands_and_never_climbs_off_after_contact():
+    scenario = Scenario()
+    sensors = scenario.world.sensors
+    assert sensors.rangefinder_min_m == 0.2 and scenario.autopilot.land_detect_s == pytest.approx(1.75)
+    flight = LockstepFlight(scenario, load_config("default"), CycleConfig(attempts=2), seed=4, max_sim_s=90.0)
+    contacts = 0
+    while not flight.finished:
+        before = flight.world.contact
+        flight.step()
+        if before is not None and flight.world.contact is None and flight.autopilot.armed:
+            assert flight.state == State.TAKING_OFF, f"left the deck at {flight.world.t:.2f} s in {flight.state}"
+        contacts += before is None and flight.world.contact is not None
+    result = flight.result()
+    assert result.successful_landings == 2 and result.relocalizations == 0
+    assert contacts == 2 and all(td.on_deck for td in flight.world.touchdowns)
