@@ -77,6 +77,7 @@ class DetectionConfig:
     split_shaded_sides: bool = True
     split_min_separation: float = 5.0
     split_min_contrast: float = 0.08
+    split_min_top_share: float = 0.5    # the split must keep at least this share of the blob as the top
     # Algorithm 1 step 5, on the mask of one blob. The contours route re-thresholds
     # the blur at half, which smooths pixel-noise jaggies without moving straight edges.
     blur_kernel_px: int = 5
@@ -123,6 +124,7 @@ class DetectionConfig:
         _check_range("open_kernel_px", self.open_kernel_px, 1, 31)
         _check_range("split_min_separation", self.split_min_separation, 0.0, 1e3)
         _check_range("split_min_contrast", self.split_min_contrast, 0.0, 1.0)
+        _check_range("split_min_top_share", self.split_min_top_share, 0.0, 1.0)
         if self.blur_kernel_px < 1 or self.blur_kernel_px % 2 == 0:
             raise ValueError(f"blur_kernel_px: must be an odd integer >= 1 (1 = no blur), got {self.blur_kernel_px}")
         _check_range("blur_sigma_px", self.blur_sigma_px, 0.0, 50.0)
@@ -252,18 +254,36 @@ class PlatformDetector:
 
     def _blob_candidates(self, hsv, red, blob, expected_area_px):
         """Detections for the deck-top-level parts of one red blob."""
-        c = self.config
         height, width = red.shape
         roi, offset = self._roi(cv2.boundingRect(blob), width, height)
         # The blob's own pixels (holes filled): another blob may share the box.
         inside = np.zeros(red[roi].shape, np.uint8)
         cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
-        top = cv2.bitwise_and(red[roi], inside)
+        blob_mask = cv2.bitwise_and(red[roi], inside)
+        found = False
+        for top in self._tops(hsv[roi][..., 2], blob_mask):
+            for detection in self._parts(top, offset, width, height, expected_area_px):
+                found = True
+                yield detection
+            if found:
+                return
+
+    def _tops(self, val, blob_mask):
+        """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean and
+        leaves most of the blob), then the whole blob, for a split that found no deck (a ring of compressed
+        edge pixels, a light border's halo: the split must not depend on how one renderer draws decks)."""
+        c = self.config
         if c.split_shaded_sides:
-            val = hsv[roi][..., 2]
-            threshold, separation, contrast = _otsu_u8(val[top > 0])
+            threshold, separation, contrast = _otsu_u8(val[blob_mask > 0])
             if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
+                top = blob_mask.copy()
                 top[val <= threshold] = 0
+                if cv2.countNonZero(top) >= c.split_min_top_share * cv2.countNonZero(blob_mask):
+                    yield top
+        yield blob_mask
+
+    def _parts(self, top, offset, width, height, expected_area_px):
+        c = self.config
         parts, _ = cv2.findContours(top, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         for part in parts:
             px, py, pw, ph = cv2.boundingRect(part)

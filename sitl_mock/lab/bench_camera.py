@@ -11,8 +11,8 @@ import time
 import cv2
 import numpy as np
 
-from .camera import CameraConfig, DownwardCamera
-from .platform import PlatformPose
+from sitl_mock.sim.camera import CameraConfig, DownwardCamera
+from sitl_mock.sim.platform import PlatformPose
 
 
 def bench_render(n_frames: int = 300) -> dict:

@@ -24,8 +24,8 @@ import numpy as np
 
 from companion.core.detection import Detection, DetectionConfig, PlatformDetector
 
-from .camera import GROUND_TEXTURES, CameraConfig, DownwardCamera, GroundDistractor
-from .platform import PlatformConfig, PlatformPose
+from sitl_mock.sim.camera import GROUND_TEXTURES, CameraConfig, DownwardCamera, GroundDistractor
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 VARIANTS = {
     "contours+diagonals": DetectionConfig(method="contours", centroid="diagonals"),

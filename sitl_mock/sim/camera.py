@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .frames import R_BODY_CAM_DOWN, rot_world_body
-from .platform import PlatformConfig, PlatformPose
+from sitl_mock.sim.frames import R_BODY_CAM_DOWN, rot_world_body
+from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 GROUND_TEXTURES = ("grass", "asphalt")
 
@@ -83,10 +83,17 @@ class CameraConfig:
     light_gain: float = 1.0
     motion_blur_px: float = 0.0  # blur streak length; 0 disables it
     motion_blur_angle_deg: float = 0.0  # streak direction from image +x towards image +y
+    white_balance_bgr: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel gains of the scene
+    distortion: tuple[float, ...] = ()  # OpenCV's k1, k2, p1, p2[, k3]: the lens; empty is a pinhole
+    jpeg_quality: int = 0  # 1..100: each frame JPEG-coded (4:2:0 chroma) as a camera streams it; 0: raw
 
     def __post_init__(self) -> None:
         if self.ground_texture not in GROUND_TEXTURES:
             raise ValueError(f"ground_texture must be one of {GROUND_TEXTURES}, got {self.ground_texture!r}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be 0 (raw) or 1..100, got {self.jpeg_quality}")
+        if self.distortion and len(self.distortion) not in (4, 5):
+            raise ValueError(f"distortion must be k1, k2, p1, p2[, k3], got {self.distortion}")
         if self.texture_size_px <= 0 or self.texture_size_px % 512:
             # The noise octaves use cells of up to 512 px and must tile exactly.
             raise ValueError("texture_size_px must be a positive multiple of 512")
@@ -252,6 +259,7 @@ class DownwardCamera:
             _motion_blur_kernel(config.motion_blur_px, config.motion_blur_angle_deg) if config.motion_blur_px > 0 else None
         )
         self._frustum = self._frustum_planes()
+        self._distort_maps = self._distortion_maps() if config.distortion else None
 
     @property
     def ground_texture_bgr(self) -> np.ndarray:
@@ -399,6 +407,9 @@ class DownwardCamera:
             if outward @ (p_world_cam[:2] - mid[:2]) > 0.0:
                 self._fill_world_polygon(frame, np.array([top[i], top[j], bottom[j], bottom[i]]), side_bgr, p_world_cam, R_world_cam)
         if p_world_cam[2] < -pose.height_m:
+            if self.platform.border_m > 0.0:
+                outer = pose.corners_world(self.platform.size_m + 2.0 * self.platform.border_m)
+                self._fill_world_polygon(frame, outer, self.platform.border_bgr, p_world_cam, R_world_cam)
             self._fill_world_polygon(frame, top, self.platform.color_bgr, p_world_cam, R_world_cam)
 
     def _fill_world_polygon(self, frame, poly_world: np.ndarray, color_bgr, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
@@ -440,6 +451,10 @@ class DownwardCamera:
         c = self.config
         if c.light_gain != 1.0:
             cv2.convertScaleAbs(frame, dst=frame, alpha=c.light_gain)
+        if c.white_balance_bgr != (1.0, 1.0, 1.0):
+            frame = cv2.multiply(frame, np.array([*c.white_balance_bgr, 0.0]), dtype=cv2.CV_8U)
+        if self._distort_maps is not None:
+            frame = cv2.remap(frame, *self._distort_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if self._blur_kernel is not None:
             frame = cv2.filter2D(frame, -1, self._blur_kernel, borderType=cv2.BORDER_REFLECT)
         if self._noise_bank is not None:
@@ -449,4 +464,17 @@ class DownwardCamera:
             window = np.s_[i, dy : dy + c.height, dx : dx + c.width]
             cv2.add(frame, positive[window], dst=frame)
             cv2.subtract(frame, negative[window], dst=frame)
+        if c.jpeg_quality:
+            ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, c.jpeg_quality,
+                                                     cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
+            frame = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
         return frame
+
+    def _distortion_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """For each pixel of the distorted image, where it is in the pinhole image (OpenCV's lens model)."""
+        c = self.config
+        u, v = np.meshgrid(np.arange(c.width, dtype=np.float32), np.arange(c.height, dtype=np.float32))
+        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+        undistorted = cv2.undistortPoints(pts, self._K, np.array(c.distortion, float), P=self._K).reshape(c.height,
+                                                                                                          c.width, 2)
+        return undistorted[..., 0].astype(np.float32), undistorted[..., 1].astype(np.float32)

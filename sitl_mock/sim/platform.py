@@ -14,6 +14,8 @@ class PlatformConfig:
     size_m: float = 1.0
     height_m: float = 0.5
     color_bgr: tuple[int, int, int] = (30, 30, 200)
+    border_m: float = 0.0                  # a frame of another colour around the red top (a landing pad's edge)
+    border_bgr: tuple[int, int, int] = (225, 225, 225)
 
 
 @dataclass(frozen=True)

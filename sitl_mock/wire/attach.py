@@ -267,6 +267,12 @@ class TruthTracker:
     def _handle_vehicle(self, msg_type: str, f: dict, t_s: float) -> None:
         if msg_type == "HEARTBEAT":
             self.armed = bool(f["base_mode"] & 128)
+        elif msg_type == "STATUSTEXT":
+            # The 1 Hz heartbeat can miss a disarm that lasts the paper's 1 s rest; ArduPilot says it at once.
+            if f.get("text", "").startswith("Disarming motors"):
+                self.armed = False
+            elif f.get("text", "").startswith("Arming motors"):
+                self.armed = True
         elif msg_type == "EXTENDED_SYS_STATE":
             self.landed_state = f["landed_state"]
         elif msg_type == "HOME_POSITION":
@@ -727,7 +733,7 @@ class Attach:
                     continue
                 self.tracker.handle(msg_type, fields, src, t, comp)
                 if is_vehicle and msg_type in ("SIM_STATE", "SIMSTATE", "GLOBAL_POSITION_INT", "HEARTBEAT",
-                                               "EXTENDED_SYS_STATE"):
+                                               "EXTENDED_SYS_STATE", "STATUSTEXT"):
                     v = self.tracker.vehicle
                     deck = self.ugv.at(t) if self.ugv is not None else self.tracker.deck
                     if v is not None and deck is not None:
