@@ -19,14 +19,15 @@ ATTEMPTS = 3
 
 
 async def send_signal(connect: str, name: str, target_system: int | None = None,
-                      target_component: int = DEFAULT_COMPONENT, timeout_s: float = 5.0) -> CommandResult:
+                      target_component: int = DEFAULT_COMPONENT, timeout_s: float = 5.0,
+                      source: tuple[int, int] = (SOURCE_SYSTEM, SOURCE_COMPONENT)) -> CommandResult:
     """Send signal `name` to (target_system, target_component) and return the companion's answer.
 
     target_system None is the autopilot's system id, which the companion adopts. timeout_s bounds
     the wait for the autopilot's heartbeat, and then again the wait for the answer (ATTEMPTS sends).
     LinkError (CommandTimeout if nobody answers) when the signal cannot be delivered.
     """
-    link = MavlinkLink(connect, source_system=SOURCE_SYSTEM, source_component=SOURCE_COMPONENT,
+    link = MavlinkLink(connect, source_system=source[0], source_component=source[1],
                        ack_timeout_s=timeout_s / ATTEMPTS, command_attempts=ATTEMPTS)
     try:
         await link.connect(timeout_s)

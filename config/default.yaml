@@ -12,6 +12,7 @@ detection:                      # section 3.2, measured in sitl_mock.lab.bench_d
   method: contours              # (differs) contours + approxPolyDP, as the authors' published code; 25 % faster than Hough
   centroid: diagonals           # (differs) the diagonals' crossing: the true image of the deck centre under perspective
   split_shaded_sides: true      # (differs) drop the darker box sides joined to the top in oblique views
+  track_roi: true               # (differs) search near the last detection first (sitl_mock.lab.bench_detection)
 height:
   source: fused                 # (differs) tilt-corrected rangefinder, aware of the deck's edge
   platform_height_m: 0.5
@@ -41,6 +42,8 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
   descent_low_mps: 2.0
   descent_switch_m: 0.7
   deadband_m: 0.0
+  feed_forward: true            # (differs) the deck's estimated velocity fed forward, the PI on what is left: at
+                                # (0.7, 0.07) lockstep, 10 attempts, touchdown error 0.22 -> 0.08 m (docs/design-notes.md)
 mission:                        # section 3.1
   loss_timeout_s: 0.5
   landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,
@@ -81,6 +84,8 @@ service:                        # the flight service around the core (companion 
     hold_mode: BRAKE            # the safe state when the service gives up control: BRAKE, LOITER or LAND, never RTL
     camera_hold_after_s: 3.0    # no frames for this long in flight: hold and report
     battery_low_pct: 20.0       # land on the platform if in view, else hold; no takeoff below it
+    operator_system_ids: [255]  # who may send takeoff/land/abort (a filter against accidents; anyone can claim 255)
+    operator_component_ids: [190]
   log:
     folder: logs                # one CSV per flight; --log-dir overrides it
     max_bytes_per_flight: 50000000

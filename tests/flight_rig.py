@@ -173,8 +173,8 @@ class Rig:
                    "--log-dir", str(self.log_dir)]
         return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
-    def signal(self, name: str, timeout_s: float = 5.0):
-        return asyncio.run(send_signal(self.gcs_url, name, timeout_s=timeout_s))
+    def signal(self, name: str, timeout_s: float = 5.0, source: tuple[int, int] = (255, 190)):
+        return asyncio.run(send_signal(self.gcs_url, name, timeout_s=timeout_s, source=source))
 
     def signal_quietly(self, name: str) -> str | None:
         """The answer's MAV_RESULT name, or None if nobody answered (yet)."""

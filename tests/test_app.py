@@ -269,3 +269,15 @@ def test_slow_vision_does_not_hold_up_the_mavlink_reader_or_the_setpoint_stream(
         assert attitude_gaps.max() < 0.15, attitude_gaps.max()
     finally:
         rig.close()
+
+
+def test_a_stranger_on_the_link_cannot_make_the_drone_take_off(rig):
+    """A client calling itself system 77 on the mock's second port, as a stranger would (issue: reliability and
+    security): refused, counted, and the vehicle stays disarmed; the ground station's own ids still work."""
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+    rig.wait_for(lambda: rig.service.preflight() == [], 10.0, "preflight checks pass")
+    assert rig.signal("takeoff", source=(77, 190)).result == "DENIED"
+    t0 = rig.world.t
+    rig.wait_for(lambda: rig.world.t > t0 + 2.0, 5.0, "2 s later")
+    assert not rig.autopilot.armed and rig.service.supervisor.refused_senders == 1
+    assert rig.signal("takeoff").result == "ACCEPTED"

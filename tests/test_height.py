@@ -35,3 +35,14 @@ def test_stale_rangefinder_falls_back_to_altitude_above_home():
 def test_unknown_source_is_refused():
     with pytest.raises(ValueError, match="source"):
         HeightConfig(source="baro")
+
+
+def test_a_reading_at_the_sensors_minimum_is_the_deck_while_the_altitude_allows_it():
+    # 0.2 m minimum: on the deck, or 5 cm above it, it reads 0.2; the EKF's altitude may be a few cm below home.
+    for alt in (-0.12, -0.05, 0.0, 0.05, 0.15):
+        h = height_above_deck(FUSED, 0.2, 0.05, 0.0, 0.0, alt_above_home_m=alt, range_min_m=0.2)
+        assert h.source == "deck" and 0.0 <= h.height_m <= 0.2
+    # Without the minimum's meaning, a reading of 0.2 with the altitude 0.12 m below home looked like the ground.
+    assert height_above_deck(FUSED, 0.2, 0.05, 0.0, 0.0, alt_above_home_m=-0.12).source == "ground"
+    # Above the ground beside the deck (0.5 m below its top) a reading at the minimum is the ground.
+    assert height_above_deck(FUSED, 0.2, 0.05, 0.0, 0.0, alt_above_home_m=-0.35, range_min_m=0.2).source == "ground"

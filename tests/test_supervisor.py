@@ -122,3 +122,14 @@ def test_a_restart_in_the_air_outside_guided_waits_for_the_pilot():
     d = s.start(0.0, air("LOITER"))
     assert not d.in_control and s.suspended and d.texts[0].text == "airborne at start: waiting for takeoff signal"
     assert s.step(inputs(DT, air("LOITER"))).setpoint is None
+
+
+def test_operator_commands_are_taken_only_from_the_configured_senders():
+    s = supervisor()
+    s.start(0.0, ground())
+    stranger = OperatorCommand(Signal.TAKEOFF, source=(77, 190))
+    d = s.step(StepInputs(0.0, ground(), Health(), None, (stranger,)))
+    assert [(a.result, a.reason) for a in d.acks] == [(AckResult.DENIED, "sender 77/190 may not command")]
+    assert d.state == State.LANDED and not d.requests and s.refused_senders == 1
+    d = s.step(StepInputs(DT, ground(), Health(), None, (OperatorCommand(Signal.TAKEOFF, source=(255, 190)),)))
+    assert d.acks[0].result == AckResult.ACCEPTED and d.state == State.TAKING_OFF

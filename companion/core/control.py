@@ -30,6 +30,9 @@ class ControlConfig:
     descent_switch_m: float = 0.7
     height_gain_per_s: float = 1.0  # holds the tracking height (P on the height error)
     vz_max_mps: float = 1.0
+    # The deck's estimated velocity (Kalman filter, level frame) added to the PI's output, which then acts only on
+    # what is left: without it a PI behind a velocity loop lags a turning deck by about a / Ki (not the paper's).
+    feed_forward: bool = False
 
 
 @dataclass

@@ -57,6 +57,7 @@ CENTROIDS = ("diagonals", "moments")
 
 _MAX_HUE = 180  # OpenCV's 8-bit hue runs 0..179 (degrees / 2)
 _MASK_ON = 255
+_ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no faster than the whole frame
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,6 @@ class DetectionConfig:
     split_shaded_sides: bool = True
     split_min_separation: float = 5.0
     split_min_contrast: float = 0.08
-    split_min_top_share: float = 0.5    # the split must keep at least this share of the blob as the top
     # Algorithm 1 step 5, on the mask of one blob. The contours route re-thresholds
     # the blur at half, which smooths pixel-noise jaggies without moving straight edges.
     blur_kernel_px: int = 5
@@ -105,6 +105,11 @@ class DetectionConfig:
     area_tolerance: float = 2.0  # with an expected area: keep expected / tol <= area <= expected * tol
     border_margin_px: int = 2
     clipped_confidence_scale: float = 0.3
+    # Search near the last detection first: a box around it, grown by this share of its size (and twice that
+    # after each frame without a detection) and at least roi_margin_px; off: every frame searched whole.
+    track_roi: bool = True
+    roi_grow: float = 0.5
+    roi_margin_px: int = 24
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -124,7 +129,6 @@ class DetectionConfig:
         _check_range("open_kernel_px", self.open_kernel_px, 1, 31)
         _check_range("split_min_separation", self.split_min_separation, 0.0, 1e3)
         _check_range("split_min_contrast", self.split_min_contrast, 0.0, 1.0)
-        _check_range("split_min_top_share", self.split_min_top_share, 0.0, 1.0)
         if self.blur_kernel_px < 1 or self.blur_kernel_px % 2 == 0:
             raise ValueError(f"blur_kernel_px: must be an odd integer >= 1 (1 = no blur), got {self.blur_kernel_px}")
         _check_range("blur_sigma_px", self.blur_sigma_px, 0.0, 50.0)
@@ -221,17 +225,62 @@ class PlatformDetector:
         deck is a deck too close to be detected, not a lost one."""
         if not _is_bgr8(bgr_frame):
             return 0.0
-        small = cv2.resize(bgr_frame, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
-        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
-        red = cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
+        red = self.red_mask(cv2.resize(bgr_frame, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
         return float(cv2.countNonZero(red)) / red.size
 
-    def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None) -> Detection | None:
-        """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content)."""
+    def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None,
+               search_box: tuple[int, int, int, int] | None = None) -> Detection | None:
+        """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content).
+
+        search_box (u0, v0, u1, v1): where the deck is expected (around the last detection); searched first,
+        and the whole frame only if the deck is not found whole inside it. The whole frame is searched on a
+        half-size mask first, and only the blobs it finds at full resolution."""
         if not _is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
             return None
-        hsv = cv2.cvtColor(bgr_frame, cv2.COLOR_BGR2HSV)
-        red = cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
+        height, width = bgr_frame.shape[:2]
+        if search_box is not None:
+            u0, v0 = max(int(search_box[0]), 0), max(int(search_box[1]), 0)
+            u1, v1 = min(int(search_box[2]), width), min(int(search_box[3]), height)
+            if u1 - u0 > 8 and v1 - v0 > 8 and (u1 - u0) * (v1 - v0) < _ROI_WORTH_SHARE * width * height:
+                found = self._search(bgr_frame, (u0, v0, u1, v1), expected_area_px)
+                if found is not None:
+                    return found
+        return self._acquire(bgr_frame, expected_area_px)
+
+    def red_mask(self, bgr: np.ndarray) -> np.ndarray:
+        return self._red(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))
+
+    def _red(self, hsv: np.ndarray) -> np.ndarray:
+        """Algorithm 1's colour threshold: red wraps around hue 0."""
+        return cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
+
+    def _acquire(self, bgr: np.ndarray, expected_area_px: float | None) -> Detection | None:
+        """The whole frame: red blobs found on a half-size mask, each then examined at full resolution."""
+        height, width = bgr.shape[:2]
+        small = cv2.resize(bgr, (width // 2, height // 2), interpolation=cv2.INTER_NEAREST)
+        blobs, _ = cv2.findContours(self.red_mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        areas = [cv2.contourArea(b) for b in blobs]
+        best, best_key = None, None
+        for i in sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: self.config.max_blobs]:
+            if 4.0 * areas[i] < self.config.min_area_px:
+                break
+            x, y, w, h = cv2.boundingRect(blobs[i])
+            pad = self._pad_px + 4
+            box = (max(2 * x - pad, 0), max(2 * y - pad, 0), min(2 * (x + w) + pad, width), min(2 * (y + h) + pad, height))
+            found = self._search(bgr, box, expected_area_px)
+            key = None if found is None else _preference(found, expected_area_px)
+            if key is not None and (best_key is None or key > best_key):
+                best, best_key = found, key
+        return best
+
+    def _search(self, bgr: np.ndarray, box: tuple[int, int, int, int], expected_area_px: float | None) -> Detection | None:
+        """The best deck inside box (u0, v0, u1, v1) of the frame. A blob the box cuts (touching a side of it
+        that is not the image's border) is no deck: it may be one seen only in part."""
+        u0, v0, u1, v1 = box
+        height, width = bgr.shape[:2]
+        region = np.ascontiguousarray(bgr[v0:v1, u0:u1])
+        hsv = cv2.cvtColor(region, cv2.COLOR_BGR2HSV)
+        red = self._red(hsv)
         if self._open_kernel is not None:
             # Drops red specks (a noisy or textured frame would give thousands of blobs) yet keeps
             # the straight sides of a large convex blob exactly: every edge pixel lies in some inner square.
@@ -240,25 +289,32 @@ class PlatformDetector:
         blobs, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         areas = [cv2.contourArea(b) for b in blobs]
         largest = sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: self.config.max_blobs]
+        cut_sides = (u0 > 0, v0 > 0, u1 < width, v1 < height)
         best, best_key = None, None
         for i in largest:
             if areas[i] < self.config.min_area_px:
                 break
-            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px):
-                key = (not candidate.clipped, candidate.area_px if expected_area_px is None else candidate.confidence)
+            bx, by, bw, bh = cv2.boundingRect(blobs[i])
+            at_side = (bx <= 0, by <= 0, bx + bw >= red.shape[1], by + bh >= red.shape[0])
+            if any(cut and at for cut, at in zip(cut_sides, at_side)):
+                continue
+            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px, (u0, v0), (width, height)):
+                key = _preference(candidate, expected_area_px)
                 if best_key is None or key > best_key:
                     best, best_key = candidate, key
         return best
 
     # ---- one red blob ---------------------------------------------------
 
-    def _blob_candidates(self, hsv, red, blob, expected_area_px):
-        """Detections for the deck-top-level parts of one red blob."""
-        height, width = red.shape
-        roi, offset = self._roi(cv2.boundingRect(blob), width, height)
+    def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None):
+        """Detections for the deck-top-level parts of one red blob of a region whose top-left is origin (u, v)
+        in the image of image_size (width, height)."""
+        roi, offset = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
         # The blob's own pixels (holes filled): another blob may share the box.
         inside = np.zeros(red[roi].shape, np.uint8)
         cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+        width, height = image_size or (red.shape[1], red.shape[0])
+        offset = offset + np.asarray(origin, float)
         blob_mask = cv2.bitwise_and(red[roi], inside)
         found = False
         for top in self._tops(hsv[roi][..., 2], blob_mask):
@@ -269,17 +325,16 @@ class PlatformDetector:
                 return
 
     def _tops(self, val, blob_mask):
-        """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean and
-        leaves most of the blob), then the whole blob, for a split that found no deck (a ring of compressed
-        edge pixels, a light border's halo: the split must not depend on how one renderer draws decks)."""
+        """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean), then
+        the whole blob, for a split that found no deck (say a ring of compressed edge pixels split from the
+        top: the split must not depend on how one renderer draws decks)."""
         c = self.config
         if c.split_shaded_sides:
             threshold, separation, contrast = _otsu_u8(val[blob_mask > 0])
             if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
                 top = blob_mask.copy()
                 top[val <= threshold] = 0
-                if cv2.countNonZero(top) >= c.split_min_top_share * cv2.countNonZero(blob_mask):
-                    yield top
+                yield top
         yield blob_mask
 
     def _parts(self, top, offset, width, height, expected_area_px):
@@ -623,6 +678,12 @@ def _median_mad(counts: np.ndarray) -> tuple[float, float]:
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
     """Cross product of homogeneous 3-vectors (line through two points, or meet of two lines); np.cross is 10x slower."""
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _preference(d: Detection, expected_area_px: float | None) -> tuple[bool, float]:
+    """Which of two detections is the deck: a whole one before a clipped one, then the more confident with an
+    expected area, else the larger (the deck stands above the ground, so it looks larger than red things on it)."""
+    return not d.clipped, d.area_px if expected_area_px is None else d.confidence
 
 
 def _pair(p: np.ndarray) -> tuple[float, float]:

@@ -36,7 +36,10 @@ class HeightEstimate:
 
 
 def height_above_deck(config: HeightConfig, range_m: float | None, range_age_s: float,
-                      roll: float, pitch: float, alt_above_home_m: float | None) -> HeightEstimate | None:
+                      roll: float, pitch: float, alt_above_home_m: float | None,
+                      range_min_m: float = 0.0) -> HeightEstimate | None:
+    """range_min_m: the sensor's minimum; a reading at it means "this close or closer", which is the deck
+    whenever the altitude above home allows it (it reads the ground only from the deck's height up)."""
     fresh = range_m is not None and range_age_s <= config.rangefinder_max_age_s
     if config.source == "rangefinder":
         return HeightEstimate(range_m, "deck") if fresh else None
@@ -44,6 +47,8 @@ def height_above_deck(config: HeightConfig, range_m: float | None, range_age_s: 
         vertical = range_m * math.cos(roll) * math.cos(pitch)
         if alt_above_home_m is None:
             return HeightEstimate(vertical, "deck")
+        if range_m <= range_min_m + 1e-6 and alt_above_home_m > range_min_m - config.platform_height_m:
+            return HeightEstimate(min(vertical, max(alt_above_home_m, 0.0)), "deck")
         to_deck = abs(vertical - alt_above_home_m)
         to_ground = abs(vertical - config.platform_height_m - alt_above_home_m)
         if to_ground < to_deck:

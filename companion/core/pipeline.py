@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.control import HeightAdaptivePI
-from companion.core.detection import Detection, PlatformDetector
+from companion.core.detection import Detection, DetectionConfig, PlatformDetector
 from companion.core.geometry import Geometry, whole_deck_fits_below_m, world_to_level
 from companion.core.height import HeightEstimate, height_above_deck
 from companion.core.measurement import Measurement, horizontal_error, measure
@@ -99,6 +99,7 @@ class Pipeline:
         # a measurement in LANDING, the deck centred and turned 45 degrees, the highest.
         self._final_entry_m = whole_deck_fits_below_m(config.camera, config.platform_size_m, math.pi / 4) \
             if config.mission.final_descent else 0.0
+        self._search_box: tuple[float, float, float, float] | None = None     # where to look for the deck first
 
     @property
     def state(self) -> State:
@@ -108,12 +109,15 @@ class Pipeline:
         c, tel = self.config, obs.telemetry
         dt = 0.0 if self._t_prev is None else max(obs.t - self._t_prev, 0.0)
         self._t_prev = obs.t
-        height = height_above_deck(c.height, tel.range_m, tel.range_age_s, tel.roll, tel.pitch, tel.alt_above_home_m)
+        height = height_above_deck(c.height, tel.range_m, tel.range_age_s, tel.roll, tel.pitch, tel.alt_above_home_m,
+                                   tel.range_min_m)
 
         detection = obs.detection
         if detection is None and obs.frame is not None:
             expected = self.geometry.expected_area_px(height.height_m, c.platform_size_m) if height else None
-            detection = self.detector.detect(obs.frame, expected_area_px=expected)
+            detection = self.detector.detect(obs.frame, expected_area_px=expected, search_box=self._search_box)
+            if c.detection.track_roi:
+                self._search_box = _next_search_box(c.detection, detection, self._search_box)
 
         measurement = None
         if detection is not None and height is not None:
@@ -164,6 +168,9 @@ class Pipeline:
             elif error is not None:
                 z = height.height_m if height else c.control.tracking_height_m
                 fwd, right = self.controller.step(error, z, dt)
+                if c.control.feed_forward and v_platform is not None:
+                    ff = world_to_level(np.array([v_platform[0], v_platform[1], 0.0]), tel.yaw)
+                    fwd, right = _limit(fwd + float(ff[0]), right + float(ff[1]), c.control.v_max_mps)
             v_level = (fwd, right, out.vz_mps)
         return Command(obs.t, out.state, v_level, 0.0, out.requests, out.events, out.lost, detection,
                        measurement, estimate, error, height)
@@ -185,3 +192,24 @@ def _deck_turn_rad(detection: Detection) -> float:
     looks the same turned by a quarter, and the image's axes are the body's for a downward camera."""
     (u0, v0), (u1, v1) = detection.corners_px[0], detection.corners_px[1]
     return math.atan2(v1 - v0, u1 - u0) % (math.pi / 2)
+
+
+def _next_search_box(config: DetectionConfig, detection: Detection | None,
+                     box: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
+    """Around a whole detection, grown by roi_grow of its size; after a miss the last box twice as large
+    (the detector searches the whole frame when the box does not help); after a clipped one, none."""
+    if detection is not None and not detection.clipped:
+        us, vs = zip(*detection.corners_px)
+        u0, v0, u1, v1 = min(us), min(vs), max(us), max(vs)
+        grow = max(config.roi_grow * max(u1 - u0, v1 - v0), config.roi_margin_px)
+        return u0 - grow, v0 - grow, u1 + grow, v1 + grow
+    if detection is None and box is not None:
+        cu, cv, hu, hv = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, box[2] - box[0], box[3] - box[1]
+        return cu - hu, cv - hv, cu + hu, cv + hv
+    return None
+
+
+def _limit(fwd: float, right: float, v_max: float) -> tuple[float, float]:
+    """The horizontal command no faster than v_max, its direction kept."""
+    n = math.hypot(fwd, right)
+    return (fwd, right) if n <= v_max else (fwd * v_max / n, right * v_max / n)

@@ -53,6 +53,10 @@ class SafetySettings:
     max_position_age_s: float = 0.5           # LOCAL_POSITION_NED: the EKF's world frame
     max_range_age_s: float = 1.0              # DISTANCE_SENSOR
     max_frame_age_s: float = 0.5
+    # Who may send takeoff, land and abort: MAVLink (system, component) ids; by default a ground station's
+    # (255, 190), as `companion signal` sends. A filter against accidents, not security: anyone can claim 255.
+    operator_system_ids: tuple[int, ...] = (255,)
+    operator_component_ids: tuple[int, ...] = (190,)
 
     def __post_init__(self) -> None:
         if self.hold_mode not in HOLD_MODES:
@@ -60,6 +64,10 @@ class SafetySettings:
                              "(RTL would fly to where the vehicle armed, not to the platform)")
         if not 0.0 <= self.battery_low_pct < 100.0:
             raise ValueError(f"battery_low_pct: must be 0..100, got {self.battery_low_pct}")
+        for name in ("operator_system_ids", "operator_component_ids"):
+            ids = getattr(self, name)
+            if not ids or not all(float(i).is_integer() and 1 <= i <= 255 for i in ids):
+                raise ValueError(f"{name}: must be a non-empty list of MAVLink ids 1..255, got {list(ids)}")
         for name in ("camera_hold_after_s", "max_heartbeat_age_s", "max_position_age_s", "max_range_age_s",
                      "max_frame_age_s"):
             require_positive(name, getattr(self, name))
@@ -156,6 +164,7 @@ class Supervisor:
         self._refusal: str | None = None
         self._last_t = -math.inf
         self._out: _Outbox = _Outbox()
+        self.refused_senders = 0         # operator commands from ids not in the safety settings
 
     @property
     def state(self) -> State:
@@ -241,6 +250,12 @@ class Supervisor:
 
     # -- operator signals ---------------------------------------------------------------------------
     def _answer(self, command: OperatorCommand, x: StepInputs) -> None:
+        system, component = command.source
+        if system not in self.safety.operator_system_ids or component not in self.safety.operator_component_ids:
+            self.refused_senders += 1
+            self._out.acks.append(Ack(command, AckResult.DENIED, f"sender {system}/{component} may not command"))
+            self._out.say(Severity.WARNING, f"{command.signal.value} from {system}/{component} refused: not an operator")
+            return
         result, why = self._accept(command.signal, x)
         self._out.acks.append(Ack(command, result, why))
         if why:

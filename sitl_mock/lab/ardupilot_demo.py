@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from sitl_mock.lab.demo import OutputRelay
+from sitl_mock.lab.demo import CompanionProcess
 from sitl_mock.wire.attach import Attach
 
 REPO = Path(__file__).resolve().parents[2]
@@ -101,37 +101,26 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
     """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line)."""
     wall0 = time.monotonic()
     sitl = ArduCopterSitl(binary, ship_speed_mps)
-    attach = proc = None
+    attach = companion = None
     log_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-")
     try:
-        time.sleep(0.5)
-        attach_port = 0
         command = [sys.executable, "-m", "companion.cli", "run", "--connect", "tcp:127.0.0.1:5760", "--config", config,
                    "--mission", "cycles", "--cycles", str(cycles), "--log-dir", log_dir.name]
         echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a 12 m circle")
-        attach = Attach(frame_port=attach_port, printer=lambda line: echo("attach: " + line))
+        attach = Attach(frame_port=0, printer=lambda line: echo("attach: " + line))
         host, port = attach.frame_address
         command += ["--camera", f"sim:{host}:{port}"]
         echo("sitl-mock demo: starting " + " ".join(command[2:]))
-        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        relay = OutputRelay(proc, echo)
+        companion = CompanionProcess(command, echo)
         attach.start()                       # 5763 opens once the companion is on 5760
-        budget = timeout_s if timeout_s is not None else BOOT_S + CYCLE_S * cycles
-        try:
-            code = proc.wait(budget)
-        except subprocess.TimeoutExpired:
-            proc.terminate()
-            code = proc.wait(15)
-            echo(f"sitl-mock demo: the companion did not finish within {budget:g} s")
-        relay.join(2.0)
+        code = companion.wait(timeout_s if timeout_s is not None else BOOT_S + CYCLE_S * cycles)
         deadline = time.monotonic() + RIDE_JUDGED_S     # the last landing's ride is judged 5 s after its disarm
         while any(td.outcome == "pending" for td in attach.touchdowns) and time.monotonic() < deadline:
             time.sleep(0.2)
         attach.stop()
     finally:
-        if proc is not None and proc.poll() is None:
-            proc.kill()
+        if companion is not None:
+            companion.kill()
         if attach is not None:
             attach.close()
         sitl.stop()
@@ -139,7 +128,7 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
     tds = attach.touchdowns
     landed = [td for td in tds if td.on_deck and td.t_disarm_s is not None and td.rode_away]
     errors = [td.error_m for td in landed]
-    reloc = relay.mission.group(3) if relay.mission else "?"
+    reloc = companion.mission.group(3) if companion.mission else "?"
     e = attach.errors
     td = f"touchdown error mean {sum(errors) / len(errors):.3f} m max {max(errors):.3f} m" if errors else \
         "no landing on the deck"

@@ -222,5 +222,66 @@ def format_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def paper_reference(bgr: np.ndarray, config: DetectionConfig = DetectionConfig()) -> tuple[float, float] | None:
+    """The paper's published pipeline, as its repository describes it, written here from that description
+    (for timing beside ours): HSV threshold, contours, approxPolyDP to four vertices, centroid from moments."""
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    red = cv2.bitwise_or(cv2.inRange(hsv, (0, config.sat_min, config.val_min), (config.hue_low_max, 255, 255)),
+                         cv2.inRange(hsv, (config.hue_high_min, config.sat_min, config.val_min), (179, 255, 255)))
+    contours, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    best, best_area = None, 0.0
+    for contour in contours:
+        area = cv2.contourArea(contour)
+        if area < config.min_area_px or area <= best_area:
+            continue
+        polygon = cv2.approxPolyDP(contour, 0.02 * cv2.arcLength(contour, True), True)
+        if len(polygon) == 4:
+            m = cv2.moments(polygon)
+            best, best_area = (m["m10"] / m["m00"], m["m01"] / m["m00"]), area
+    return best
+
+
+def bench_speed(n: int = 300, seed: int = 1) -> dict:
+    """Median and p99 ms a frame, one core, on whole-deck frames above 1.5 m (textured ground, tilt, noise):
+    the paper's reference, our whole-frame search, and ours tracking (searching near the last detection, the
+    deck moved by a few pixels between frames as at 60 Hz)."""
+    frames = [f for f in make_frames(n, 0, seed) if f.kind == "whole" and f.expected_area_px < _area_at_m(1.5)]
+    detector = PlatformDetector(DetectionConfig())
+    threads_before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    times = {"paper reference (whole frame)": [], "ours, whole frame": [], "ours, tracking": []}
+    try:
+        for f in frames:
+            for name, run in (("paper reference (whole frame)", lambda: paper_reference(f.image)),
+                              ("ours, whole frame", lambda: detector.detect(f.image, f.expected_area_px))):
+                t0 = time.perf_counter()
+                run()
+                times[name].append(1e3 * (time.perf_counter() - t0))
+            found = detector.detect(f.image, f.expected_area_px)
+            if found is None:
+                continue
+            us, vs = zip(*found.corners_px)
+            shift = 4.0                           # 0.24 m/s at 4 m, one 60 Hz frame: about 4 px
+            grow = max(0.5 * max(max(us) - min(us), max(vs) - min(vs)), 24.0)
+            box = (min(us) - grow + shift, min(vs) - grow - shift, max(us) + grow + shift, max(vs) + grow - shift)
+            t0 = time.perf_counter()
+            detector.detect(f.image, f.expected_area_px, search_box=box)
+            times["ours, tracking"].append(1e3 * (time.perf_counter() - t0))
+    finally:
+        cv2.setNumThreads(threads_before)
+    return {name: (float(np.median(t)), float(np.percentile(t, 99)), len(t)) for name, t in times.items()}
+
+
+def _area_at_m(height_m: float) -> float:
+    f = CameraConfig().focal_px
+    return (f * PlatformConfig().size_m / height_m) ** 2
+
+
 if __name__ == "__main__":
     print(format_table(bench_detection(int(sys.argv[1]) if len(sys.argv) > 1 else 600)))
+    print()
+    speed = bench_speed()
+    reference = speed["paper reference (whole frame)"][0]
+    for name, (median, p99, count) in speed.items():
+        print(f"{name:30s} median {median:5.2f} ms  p99 {p99:5.2f} ms  ({median / reference:4.2f} x the reference)  "
+              f"{count} frames")

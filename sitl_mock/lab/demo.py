@@ -100,19 +100,11 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     runner.start()
     command = companion_command(port, runner.frame_address, cycles, log_dir, config)
     echo("sitl-mock demo: starting " + " ".join(command[2:]))
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
     mission = None
     try:
-        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        reader = OutputRelay(proc, echo)
-        try:
-            code = proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.terminate()
-            code = proc.wait(10)
-            echo(f"sitl-mock demo: the companion did not finish within {timeout_s:g} s")
-        reader.join(2.0)
-        mission = reader.mission
+        companion = CompanionProcess(command, echo)
+        code = companion.wait(timeout_s)
+        mission = companion.mission
     finally:
         runner.stop()
         if own_dir is not None:
@@ -129,6 +121,35 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
                f"{reloc} re-localizations, MAE x {e.mae_x:.3f} m y {e.mae_y:.3f} m, {td}; "
                f"{runner.world.t:.0f} s simulated in {time.monotonic() - wall0:.0f} s; companion exit {code}")
     return ok, summary
+
+
+class CompanionProcess:
+    """`companion run` as a process of its own: its output echoed indented, its mission line kept."""
+
+    def __init__(self, command: list[str], echo):
+        self.echo = echo
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self._relay = OutputRelay(self.proc, echo)
+
+    @property
+    def mission(self) -> re.Match | None:
+        return self._relay.mission
+
+    def wait(self, timeout_s: float) -> int:
+        """Its exit status; SIGTERM (the vehicle left holding) if it has not finished within timeout_s."""
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            code = self.proc.wait(15)
+            self.echo(f"sitl-mock demo: the companion did not finish within {timeout_s:g} s")
+        self._relay.join(2.0)
+        return code
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
 
 
 class OutputRelay(threading.Thread):
