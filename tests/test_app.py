@@ -233,12 +233,13 @@ def test_rtl_is_not_a_hold_mode():
 
 
 def test_slow_vision_does_not_hold_up_the_mavlink_reader_or_the_setpoint_stream(monkeypatch):
-    """Each detection made to cost 250 ms of CPU-bound Python (it keeps the GIL between switches, unlike a
-    sleep). With the step on the event loop, the reader and the stream would wait 250 ms at every frame."""
+    """Each detection made to cost 600 ms of CPU-bound Python (it keeps the GIL between switches, unlike a
+    sleep). With the step on the event loop, the reader and the stream would wait 600 ms at every frame; off
+    it, their gaps stay near their periods (seen at most 0.15 s with both cores busy with other work)."""
     from companion.core.detection import PlatformDetector
     from companion.mavlink.link import MavlinkLink
 
-    slow_s, detect = 0.25, PlatformDetector.detect
+    slow_s, detect = 0.6, PlatformDetector.detect
 
     def slow_detect(self, *args, **kwargs):
         end = time.perf_counter() + slow_s
@@ -259,14 +260,14 @@ def test_slow_vision_does_not_hold_up_the_mavlink_reader_or_the_setpoint_stream(
         assert rig.signal("takeoff").result == "ACCEPTED"
         rig.wait_for(lambda: rig.service.supervisor.in_control and len(sent) > 0, 15.0, "streaming setpoints")
         t0 = time.monotonic()
-        time.sleep(3.0)
+        time.sleep(4.0)
         window = lambda times: [t for t in times if t >= t0]
         setpoint_gaps, attitude_gaps = np.diff(window(sent)), np.diff(window(read))
         steps = list(rig.service.stats.step_wall_s)[-5:]
         assert min(steps) >= slow_s                                   # the steps really are slow
-        # 20 Hz stream (50 ms) and 50 Hz ATTITUDE (20 ms): a gap of a whole step would be 250 ms.
-        assert setpoint_gaps.max() < 0.15, setpoint_gaps.max()
-        assert attitude_gaps.max() < 0.15, attitude_gaps.max()
+        # 20 Hz stream (50 ms) and 50 Hz ATTITUDE (20 ms): a gap of a whole step would be 600 ms.
+        assert setpoint_gaps.max() < 0.3, setpoint_gaps.max()
+        assert attitude_gaps.max() < 0.3, attitude_gaps.max()
     finally:
         rig.close()
 
