@@ -170,13 +170,19 @@ def main(argv: list[str] | None = None) -> int:
     cells = list(full_grid()) if args.grid else list(ONE_AT_A_TIME)
     worst, t0 = None, time.perf_counter()
     print(f"{len(cells)} cells x {args.frames} frames, 640x480, grass, sensor noise; default detector")
+    skipped = 0
     for cell in cells:
-        s = score(cell, args.frames)
+        try:
+            s = score(cell, args.frames)
+        except ValueError:                       # e.g. a 1 m deck turned 45 deg does not fit in view at 0.8 m
+            skipped += 1
+            print(f"   n/a  the deck does not fit in the view: {cell.label()}", flush=True)
+            continue
         print(f"{s.rate:6.1%}  p50 {s.p50_px:5.2f} px  p95 {s.p95_px:5.2f} px  p95 {100 * s.p95_m:5.1f} cm  {cell.label()}",
               flush=True)
         worst = s if worst is None or (s.rate, -s.p95_px) < (worst.rate, -worst.p95_px) else worst
     print(f"worst cell: {worst.rate:.1%} detected, p95 {worst.p95_px:.2f} px: {worst.cell.label()}; "
-          f"{time.perf_counter() - t0:.0f} s")
+          f"{skipped} cells where the deck cannot fit; {time.perf_counter() - t0:.0f} s")
     return 0
 
 

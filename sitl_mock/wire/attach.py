@@ -50,6 +50,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from sitl_mock.wire.background import BackgroundLoop
 from sitl_mock.sim.camera import CameraConfig, DownwardCamera
 from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 from sitl_mock.sim.tracking_error import ErrorStats
@@ -532,7 +533,7 @@ class _InFlight:
     frame: np.ndarray
 
 
-class Attach:
+class Attach(BackgroundLoop):
     """Camera world for a real SITL: truth from MAVLink, frames on the frame stream, touchdowns judged.
 
     connect: pymavlink connection string of a spare SITL port.
@@ -542,6 +543,8 @@ class Attach:
     ugv: draw sitl_mock's own UGV as the deck instead of the SITL's ship.
     `run()` blocks (until duration_s of SITL time, or stop()); `start()`/`stop()` run it in a thread.
     """
+
+    thread_name = "attach"
 
     def __init__(self, connect: str = DEFAULT_CONNECT, frame_host: str = DEFAULT_FRAME_HOST,
                  frame_port: int = DEFAULT_FRAME_PORT, rate_hz: float | None = None, platform_size_m: float = 1.0,
@@ -576,9 +579,7 @@ class Attach:
         self._in_flight: deque[_InFlight] = deque()
         self._seq = 0
         self._conn = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        BackgroundLoop.__init__(self)
         self._closed = False
         self._lock = threading.Lock()
 
@@ -618,34 +619,6 @@ class Attach:
             self._loop(duration_s)
         finally:
             self.close()
-
-    def start(self, duration_s: float | None = None) -> Attach:
-        self._thread = threading.Thread(target=self._run_in_thread, args=(duration_s,), name="attach", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                raise RuntimeError("attach loop did not stop")
-        self.close()
-        if self._error is not None:
-            raise self._error
-
-    def __enter__(self) -> Attach:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def _run_in_thread(self, duration_s: float | None) -> None:
-        try:
-            self._loop(duration_s)
-        except BaseException as exc:
-            self._error = exc
-            log.exception("attach loop failed")
 
     def close(self) -> None:
         if self._closed:

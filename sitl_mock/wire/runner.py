@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 
 from companion import frame_protocol
+from sitl_mock.wire.background import BackgroundLoop
 from sitl_mock.sim.autopilot import Autopilot
 from sitl_mock.sim.camera_feed import CameraFeed
 from sitl_mock.wire.frame_stream import FrameServer
@@ -45,7 +46,7 @@ class FramePublisher:
         self.server.close()
 
 
-class Runner:
+class Runner(BackgroundLoop):
     """One simulated flight: world, autopilot, MAVLink server and camera feed, paced against the wall clock.
 
     speedup: simulated seconds per wall second; 0 runs as fast as possible.
@@ -54,6 +55,8 @@ class Runner:
     A Runner runs once: `run()` (blocking, stops on SIGINT/SIGTERM when in the main
     thread) or `start()` ... `stop()` (a background thread, for tests).
     """
+
+    thread_name = "sitl-mock"
 
     def __init__(self, scenario: Scenario, speedup: float = 1.0,
                  endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
@@ -76,9 +79,7 @@ class Runner:
         except OSError:
             self.server.close()
             raise
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        BackgroundLoop.__init__(self)
         self._warned_lag = False
         self._closed = False
 
@@ -95,41 +96,7 @@ class Runner:
         finally:
             for sig, handler in restore.items():
                 signal.signal(sig, handler)
-            self._close()
-
-    def start(self, duration_s: float | None = None) -> Runner:
-        """Run in a background thread; the ports are bound already, so clients may connect at once."""
-        self._thread = threading.Thread(target=self._run_in_thread, args=(duration_s,),
-                                        name="sitl-mock", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop the loop (from any thread), wait for it, and re-raise anything that broke it."""
-        self._stop.set()
-        if self._thread is None:
-            self._close()                 # never started: just release the ports
-        else:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                raise RuntimeError(f"sitl-mock loop did not stop within {timeout_s} s")
-        if self._error is not None:
-            raise self._error
-
-    def __enter__(self) -> Runner:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def _run_in_thread(self, duration_s: float | None) -> None:
-        try:
-            self._loop(duration_s)
-        except BaseException as exc:      # handed to stop(), which re-raises it in the caller
-            self._error = exc
-            log.exception("sitl-mock loop failed")
-        finally:
-            self._close()
+            self.close()
 
     def _install_signal_handlers(self) -> dict:
         if threading.current_thread() is not threading.main_thread():
@@ -167,7 +134,7 @@ class Runner:
             return time.monotonic(), self.world.t
         return wall0, sim0
 
-    def _close(self) -> None:
+    def close(self) -> None:
         if self._closed:
             return
         self._closed = True
