@@ -15,6 +15,7 @@ from companion.core.cycle_mission import CycleConfig
 from companion.core.detection import DetectionConfig
 from companion.core.geometry import CameraModel
 from companion.core.height import HeightConfig
+from companion.core.markers import MarkerConfig
 from companion.core.measurement import MeasurementConfig
 from companion.core.mission import MissionConfig
 from companion.core.prediction import PredictionConfig
@@ -33,6 +34,7 @@ class CoreConfig:
     platform_size_m: float = 1.0
     camera: CameraModel = field(default_factory=CameraModel)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
+    markers: MarkerConfig = field(default_factory=MarkerConfig)   # the deck's tags (detection.mode marker, fused)
     height: HeightConfig = field(default_factory=HeightConfig)
     measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
     prediction: PredictionConfig = field(default_factory=PredictionConfig)

@@ -33,6 +33,16 @@ class ControlConfig:
     # The deck's estimated velocity (Kalman filter, level frame) added to the PI's output, which then acts only on
     # what is left: without it a PI behind a velocity loop lags a turning deck by about a / Ki (not the paper's).
     feed_forward: bool = False
+    # The feed-forward is the deck's velocity predicted to when the command takes effect: the frame's age (measured
+    # per frame) plus these two, the link's delay and the vehicle's velocity response (its 63 % time). Only a
+    # motion model with acceleration (prediction.motion_model) makes the prediction differ from now.
+    lead_link_s: float = 0.0
+    lead_response_s: float = 0.0
+    # Heading alignment (not the paper's, which keeps its heading): turn towards the nearest side of the square
+    # deck as detected (its tags, else its outline), so the drone lands square on it. A yaw rate, P on the angle.
+    align_heading: bool = False
+    yaw_gain_per_s: float = 1.0
+    yaw_rate_max_radps: float = 0.5
 
 
 @dataclass

@@ -52,6 +52,7 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 
+MODES = ("colour", "marker", "fused")      # see companion.core.markers for the tags
 METHODS = ("contours", "hough")
 CENTROIDS = ("diagonals", "moments")
 
@@ -64,6 +65,9 @@ _ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no
 class DetectionConfig:
     """Every threshold of the deck detector (built from YAML by ``companion.config``)."""
 
+    # What finds the deck: its red colour (the paper), its tags (companion.core.markers), or both (a blob
+    # only where a tag confirms it).
+    mode: str = "colour"
     method: str = "contours"
     centroid: str = "diagonals"
     # Red wraps around hue 0: keep hue <= hue_low_max or hue >= hue_high_min (OpenCV 0..179).
@@ -112,6 +116,8 @@ class DetectionConfig:
     roi_margin_px: int = 24
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode: must be one of {MODES}, got {self.mode!r}")
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
         if self.centroid not in CENTROIDS:
@@ -176,6 +182,11 @@ class Detection:
     visible_px: for a clipped detection, the outline of the visible part as a
         polygon (vertices on the border are cut points, the others are deck
         corners), from which the caller can rebuild the centre; empty otherwise.
+    forward_px, deck_cam_m: from the deck's tags (``companion.core.markers``),
+        else None: the pixel of the deck-top point a quarter of the deck's side
+        ahead of its centre (so the deck's heading follows with the height),
+        and the deck centre in the camera frame, metres (from solvePnP; its
+        direction and range are sure where the tilt of one small tag is not).
     """
 
     centroid_px: tuple[float, float]
@@ -185,6 +196,8 @@ class Detection:
     clipped: bool
     method: str
     visible_px: tuple[tuple[float, float], ...] = ()
+    forward_px: tuple[float, float] | None = None
+    deck_cam_m: tuple[float, float, float] | None = None
 
 
 class PlatformDetector:
@@ -376,7 +389,7 @@ class PlatformDetector:
         fit = _fit_by_contour(blurred, c) if c.method == "contours" else _fit_by_hough(blurred, mask, c)
         if fit is None:
             return None
-        corners = _order_clockwise(fit)
+        corners = order_clockwise(fit)
         shape_score = _shape_score(corners, area, c)
         if shape_score is None:
             return None
@@ -402,7 +415,7 @@ class PlatformDetector:
             return None
         m = cv2.moments(mask, binaryImage=True)
         centroid = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
-        box = _order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
+        box = order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
         visible = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
         # Only "not larger than expected" can be checked: a visible part is smaller than the deck.
         too_large = expected_area_px is not None and area > expected_area_px
@@ -477,7 +490,7 @@ def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> 
             return None
         points = np.concatenate((a[members], b[members]))
         weights = np.concatenate((length[members], length[members]))
-        lines.append(_tls_line(points, weights))
+        lines.append(_tls_lines(points, weights[None, :])[0])
     corners = _intersect_adjacent(lines)
     if corners is None:
         return None
@@ -513,38 +526,38 @@ def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
 
 def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
     """Re-fit each side to the boundary points along it (trimmed at the rounded corners), move it outward_px
-    away from the centre, and re-intersect."""
+    away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the major axis of
+    its points' scatter, in closed form for 2 x 2); the four sides are fitted at once."""
+    p = corners
+    side = np.roll(corners, -1, axis=0) - p                              # 4 x 2
+    side_len = np.hypot(side[:, 0], side[:, 1])
+    if side_len.min() < 2.0:
+        return None
+    rel = boundary[None, :, :] - p[:, None, :]                          # 4 x N x 2
+    along = (rel[..., 0] * side[:, 0:1] + rel[..., 1] * side[:, 1:2]) / (side_len**2)[:, None]
+    across = np.abs(rel[..., 1] * side[:, 0:1] - rel[..., 0] * side[:, 1:2]) / side_len[:, None]
+    near = ((across <= c.side_fit_inlier_px) & (along >= c.side_fit_trim_frac)
+            & (along <= 1.0 - c.side_fit_trim_frac)).astype(float)      # 4 x N weights
+    if near.sum(axis=1).min() < 2:
+        return None
+    lines = _tls_lines(boundary, near)
     centre = corners.mean(axis=0)
-    lines = []
-    for i in range(4):
-        p, q = corners[i], corners[(i + 1) % 4]
-        side = q - p
-        side_len = float(np.hypot(*side))
-        if side_len < 2.0:
-            return None
-        along = (boundary - p) @ side / side_len**2
-        across = np.abs((boundary - p) @ np.array([-side[1], side[0]])) / side_len
-        near = (across <= c.side_fit_inlier_px) & (along >= c.side_fit_trim_frac) & (along <= 1.0 - c.side_fit_trim_frac)
-        if np.count_nonzero(near) < 2:
-            return None
-        line = _tls_line(boundary[near], np.ones(np.count_nonzero(near)))
-        if line[:2] @ centre + line[2] > 0.0:
-            line = -line  # orient the normal outwards, so +outward_px grows the quadrilateral
-        lines.append(line - np.array([0.0, 0.0, outward_px]))
-    return _intersect_adjacent(lines)
+    lines[lines[:, :2] @ centre + lines[:, 2] > 0.0] *= -1.0               # orient the normals outwards
+    lines[:, 2] -= outward_px
+    return _intersect_adjacent(list(lines))
 
 
-def _tls_line(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Homogeneous line (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, minimising weighted squared distances.
-
-    The direction is the scatter matrix's major axis, in closed form for 2 x 2.
-    """
-    mean = weights @ points / weights.sum()
-    d = points - mean
-    sxx, syy, sxy = weights @ (d[:, 0] ** 2), weights @ (d[:, 1] ** 2), weights @ (d[:, 0] * d[:, 1])
-    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-    a, b = -math.sin(theta), math.cos(theta)
-    return np.array([a, b, -(a * mean[0] + b * mean[1])])
+def _tls_lines(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """K homogeneous lines (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, each minimising the squared distances
+    of the N points weighted by its row of weights (K x N): the scatter matrix's major axis, closed form for 2 x 2."""
+    n = weights.sum(axis=1)
+    x, y = points[:, 0], points[:, 1]
+    mx, my = weights @ x / n, weights @ y / n
+    dx, dy = x[None, :] - mx[:, None], y[None, :] - my[:, None]
+    sxx, syy, sxy = (weights * dx * dx).sum(axis=1), (weights * dy * dy).sum(axis=1), (weights * dx * dy).sum(axis=1)
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    a, b = -np.sin(theta), np.cos(theta)
+    return np.column_stack((a, b, -(a * mx + b * my)))
 
 
 def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
@@ -561,12 +574,13 @@ def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
 # ---- quadrilateral geometry -------------------------------------------------
 
 
-def _order_clockwise(corners: np.ndarray) -> np.ndarray:
+def order_clockwise(corners: np.ndarray) -> np.ndarray:
     """Clockwise on screen (v points down, so that is increasing atan2(v, u)), from the smallest u + v."""
-    centre = corners.mean(axis=0)
-    order = np.argsort(np.arctan2(corners[:, 1] - centre[1], corners[:, 0] - centre[0]))
-    ordered = corners[order]
-    return np.roll(ordered, -int(np.argmin(ordered.sum(axis=1))), axis=0)
+    pts = [(float(u), float(v)) for u, v in corners]
+    cu, cv = sum(u for u, _ in pts) / len(pts), sum(v for _, v in pts) / len(pts)
+    pts.sort(key=lambda q: math.atan2(q[1] - cv, q[0] - cu))
+    first = min(range(len(pts)), key=lambda i: pts[i][0] + pts[i][1])
+    return np.array(pts[first:] + pts[:first])
 
 
 def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> float | None:
@@ -582,14 +596,14 @@ def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> flo
     side_ratio = sides.max() / sides.min()
     if side_ratio > c.max_side_ratio or max(diagonals) / min(diagonals) > c.max_diagonal_ratio:
         return None
-    quad_area = _polygon_area(corners)
+    quad_area = polygon_area(corners)
     fill = min(area_px / quad_area, quad_area / area_px) if quad_area > 0.0 else 0.0
     if fill < c.min_fill_ratio:
         return None
     return fill / side_ratio
 
 
-def _polygon_area(poly: np.ndarray) -> float:
+def polygon_area(poly: np.ndarray) -> float:
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
 

@@ -97,6 +97,19 @@ class Geometry:
         s = (height_m - cam_level[2]) / ray_level[2]
         return cam_level + s * ray_level
 
+    def height_of(self, p_cam: tuple[float, float, float], roll: float, pitch: float) -> float:
+        """The height above the deck of the body origin, from the deck centre's position in the camera frame
+        (from its tags) and the attitude: the level frame's down component of the deck centre."""
+        return float((rot_level_body(roll, pitch) @ (self.R_bc @ np.asarray(p_cam, float) + self.t_bc))[2])
+
+    def heading_of(self, centre_px: tuple[float, float], ahead_px: tuple[float, float], height_m: float,
+                   roll: float, pitch: float) -> float:
+        """The deck's heading relative to the UAV's (level frame, positive to the right) from the pixels of its
+        centre and of a point ahead of it on the deck top."""
+        a = self.platform_level(centre_px, height_m, roll, pitch, compensate_tilt=True)
+        b = self.platform_level(ahead_px, height_m, roll, pitch, compensate_tilt=True)
+        return math.atan2(b[1] - a[1], b[0] - a[0])
+
     def beam_pixel(self, height_m: float) -> tuple[float, float]:
         """Where the body-down axis (the rangefinder's beam) meets the deck plane, in pixels (level flight)."""
         p_cam = self.R_bc.T @ (np.array([0.0, 0.0, height_m]) - self.t_bc)

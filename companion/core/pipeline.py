@@ -17,6 +17,7 @@ from companion.core.control import HeightAdaptivePI
 from companion.core.detection import Detection, DetectionConfig, PlatformDetector
 from companion.core.geometry import Geometry, whole_deck_fits_below_m, world_to_level
 from companion.core.height import HeightEstimate, height_above_deck
+from companion.core.markers import FusedDetector, MarkerDetector
 from companion.core.measurement import Measurement, horizontal_error, measure
 from companion.core.mission import LANDED_ON_GROUND, Event, Mission, MissionInputs, Signal, State
 from companion.core.prediction import PlatformEstimate, PlatformPredictor
@@ -49,6 +50,7 @@ class Observation:
     frame: np.ndarray | None = None                       # BGR; or give the detection instead
     detection: Detection | None = None
     signals: frozenset[Signal] = frozenset()
+    latency_s: float = 0.0                                # the frame's age when this step's command leaves
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,8 @@ def initial_state(telemetry: Telemetry) -> State:
 class Pipeline:
     def __init__(self, config: CoreConfig | None = None, state: State = State.LANDED):
         self.config = config = config or CoreConfig()
-        self.detector = PlatformDetector(config.detection)
+        self.colour = PlatformDetector(config.detection)
+        self.detector = _detector(config, self.colour)
         self.geometry = Geometry(config.camera)
         self.predictor = PlatformPredictor(config.prediction)
         self.controller = HeightAdaptivePI(config.control)
@@ -119,6 +122,9 @@ class Pipeline:
             if c.detection.track_roi:
                 self._search_box = _next_search_box(c.detection, detection, self._search_box)
 
+        if detection is not None and detection.deck_cam_m is not None and (height is None or height.source != "deck"):
+            # No rangefinder reading of the deck (none, stale, or the ground beside it): the tags' own range.
+            height = HeightEstimate(self.geometry.height_of(detection.deck_cam_m, tel.roll, tel.pitch), "marker")
         measurement = None
         if detection is not None and height is not None:
             measurement = measure(c.measurement, self.geometry, obs.t, detection, c.platform_size_m,
@@ -132,7 +138,7 @@ class Pipeline:
             elif detection is not None and detection.clipped and height is not None:
                 self._final_entry_m = max(self._final_entry_m, height.height_m)    # seen not to fit any more
             elif detection is None and obs.frame is not None:
-                seen = self.detector.red_fraction(obs.frame) >= c.mission.deck_fill_fraction   # the deck fills the view
+                seen = self.colour.red_fraction(obs.frame) >= c.mission.deck_fill_fraction   # the deck fills the view
         if measurement is not None:
             self._last_measurement = measurement
             if c.prediction.enabled and measurement.p_world is not None:
@@ -169,11 +175,30 @@ class Pipeline:
                 z = height.height_m if height else c.control.tracking_height_m
                 fwd, right = self.controller.step(error, z, dt)
                 if c.control.feed_forward and v_platform is not None:
-                    ff = world_to_level(np.array([v_platform[0], v_platform[1], 0.0]), tel.yaw)
+                    # The deck's velocity when this command takes effect: the frame's age, the link, the vehicle.
+                    lead = obs.latency_s + c.control.lead_link_s + c.control.lead_response_s
+                    v_ff = estimate.velocity_after(lead)
+                    ff = world_to_level(np.array([v_ff[0], v_ff[1], 0.0]), tel.yaw)
                     fwd, right = _limit(fwd + float(ff[0]), right + float(ff[1]), c.control.v_max_mps)
             v_level = (fwd, right, out.vz_mps)
-        return Command(obs.t, out.state, v_level, 0.0, out.requests, out.events, out.lost, detection,
+        yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
+        return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
                        measurement, estimate, error, height)
+
+    def _yaw_rate(self, detection: Detection | None, height: HeightEstimate | None, tel: Telemetry) -> float:
+        """Heading alignment: towards the nearest side of the deck, from its tags (else its outline)."""
+        c = self.config.control
+        if not c.align_heading or detection is None or detection.clipped or height is None:
+            return 0.0
+        ahead = detection.forward_px if detection.forward_px is not None else detection.corners_px[1]
+        behind = detection.centroid_px if detection.forward_px is not None else detection.corners_px[0]
+        try:
+            heading = self.geometry.heading_of(behind, ahead, height.height_m, tel.roll, tel.pitch)
+        except ValueError:
+            return 0.0
+        quarter = math.pi / 2
+        error = (heading + quarter / 2) % quarter - quarter / 2          # a square deck: its nearest side
+        return max(-c.yaw_rate_max_radps, min(c.yaw_rate_max_radps, c.yaw_gain_per_s * error))
 
     def _target_error(self, estimate: PlatformEstimate | None, tel: Telemetry) -> tuple[float, float] | None:
         """The platform (predicted, section 3.3.2, or as last measured) relative to the UAV, level frame."""
@@ -185,6 +210,14 @@ class Pipeline:
         if m is None or m.t < self._t_prev - self.config.mission.loss_timeout_s:
             return None
         return m.p_level[0], m.p_level[1]
+
+
+def _detector(config: CoreConfig, colour: PlatformDetector):
+    """The deck detector detection.mode asks for: colour (the paper's), the tags, or both (companion.core.markers)."""
+    if config.detection.mode == "colour":
+        return colour
+    tags = MarkerDetector(config.markers, config.camera, config.platform_size_m)
+    return tags if config.detection.mode == "marker" else FusedDetector(colour, tags)
 
 
 def _deck_turn_rad(detection: Detection) -> float:

@@ -47,6 +47,8 @@ _MIP_LEVELS = 4
 _NOISE_BANK_SIZE = 4
 _NOISE_PAD_PX = 32  # bank images are larger than a frame; each frame uses a random crop
 _TEXTURE_STREAM, _NOISE_STREAM, _FRAME_STREAM = range(3)  # independent RNG streams per seed
+_PANEL_M_PER_PX = 0.00125  # the marker panel's texture: 1.25 mm a texel (a 0.10 m tag's cell is 10 texels)
+_PANEL_WHITE, _PANEL_BLACK = 235, 25
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,33 @@ class CameraConfig:
         """3x3 pinhole matrix K (fx = fy, cx = width / 2, cy = height / 2)."""
         f = self.focal_px
         return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------
+# The marker deck's panel
+
+
+def _marker_panel(platform: PlatformConfig) -> tuple[np.ndarray, tuple[float, float]]:
+    """The white panel holding the deck's two tags, as a grey texture (rows from the deck's front, columns
+    from its left, _PANEL_M_PER_PX a texel), with the deck coordinates (forward of its first row, right of its
+    first column). Each tag keeps a white margin of one of its cells around it."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    cells = dictionary.markerSize + 2                       # the data bits and the black border
+    tags = ((platform.marker_large_id, platform.marker_large_centre_m, platform.marker_large_size_m),
+            (platform.marker_small_id, platform.marker_small_centre_m, platform.marker_small_size_m))
+    margin = [size / cells for _, _, size in tags]
+    x_max = max(cx + size / 2 + m for (_, (cx, _), size), m in zip(tags, margin))
+    x_min = min(cx - size / 2 - m for (_, (cx, _), size), m in zip(tags, margin))
+    y_max = max(cy + size / 2 + m for (_, (_, cy), size), m in zip(tags, margin))
+    y_min = min(cy - size / 2 - m for (_, (_, cy), size), m in zip(tags, margin))
+    s = _PANEL_M_PER_PX
+    texture = np.full((round((x_max - x_min) / s), round((y_max - y_min) / s)), _PANEL_WHITE, np.uint8)
+    for tag_id, (cx, cy), size in tags:
+        n = round(size / s)
+        tag = cv2.aruco.generateImageMarker(dictionary, tag_id, n)
+        row, col = round((x_max - (cx + size / 2)) / s), round((cy - size / 2 - y_min) / s)
+        texture[row:row + n, col:col + n] = np.where(tag > 127, _PANEL_WHITE, _PANEL_BLACK)
+    return texture, (x_max, y_min)
 
 
 # --------------------------------------------------------------------------
@@ -260,6 +289,7 @@ class DownwardCamera:
         )
         self._frustum = self._frustum_planes()
         self._distort_maps = self._distortion_maps() if config.distortion else None
+        self._panel = _marker_panel(platform) if platform.markers else None
 
     @property
     def ground_texture_bgr(self) -> np.ndarray:
@@ -411,6 +441,36 @@ class DownwardCamera:
                 outer = pose.corners_world(self.platform.size_m + 2.0 * self.platform.border_m)
                 self._fill_world_polygon(frame, outer, self.platform.border_bgr, p_world_cam, R_world_cam)
             self._fill_world_polygon(frame, top, self.platform.color_bgr, p_world_cam, R_world_cam)
+            if self._panel is not None:
+                self._draw_panel(frame, p_world_cam, R_world_cam, pose)
+
+    def _draw_panel(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray,
+                    pose: PlatformPose) -> None:
+        """The tags' white panel on the deck top: its texture warped with the top plane's homography, into the
+        panel's bounding box only (pixels that map outside the texture keep the red top)."""
+        texture, (x_max, y_min) = self._panel
+        s = _PANEL_M_PER_PX
+        c, sn = math.cos(pose.yaw), math.sin(pose.yaw)
+        e_fwd, e_right = np.array([c, sn, 0.0]), np.array([-sn, c, 0.0])
+        R_cw = R_world_cam.T
+        # Texel (tx, ty) -> deck (forward, right) = (x_max - (ty + 1/2) s, y_min + (tx + 1/2) s) -> image.
+        deck_from_texel = np.array([[0.0, -s, x_max - s / 2], [s, 0.0, y_min + s / 2], [0.0, 0.0, 1.0]])
+        image_from_deck = self._K @ np.column_stack((R_cw @ e_fwd, R_cw @ e_right, R_cw @ (pose.p_world_top - p_world_cam)))
+        H = image_from_deck @ deck_from_texel
+        rows, cols = texture.shape
+        corners = np.array([[0, 0, 1], [cols, 0, 1], [cols, rows, 1], [0, rows, 1]], float) @ H.T
+        if np.any(corners[:, 2] <= _NEAR_M):
+            return
+        uv = corners[:, :2] / corners[:, 2:3]
+        u0, v0 = max(int(np.floor(uv[:, 0].min())), 0), max(int(np.floor(uv[:, 1].min())), 0)
+        u1, v1 = min(int(np.ceil(uv[:, 0].max())) + 1, frame.shape[1]), min(int(np.ceil(uv[:, 1].max())) + 1, frame.shape[0])
+        if u1 <= u0 or v1 <= v0:
+            return
+        shift = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]])
+        region = np.ascontiguousarray(frame[v0:v1, u0:u1])
+        cv2.warpPerspective(cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR), shift @ H, (u1 - u0, v1 - v0), dst=region,
+                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+        frame[v0:v1, u0:u1] = region
 
     def _fill_world_polygon(self, frame, poly_world: np.ndarray, color_bgr, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
         """Fill a convex planar world polygon, clipped to the view frustum first (corners may be behind the camera)."""

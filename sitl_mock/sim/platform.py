@@ -16,6 +16,15 @@ class PlatformConfig:
     color_bgr: tuple[int, int, int] = (30, 30, 200)
     border_m: float = 0.0                  # a frame of another colour around the red top (a landing pad's edge)
     border_bgr: tuple[int, int, int] = (225, 225, 225)
+    # Two AprilTag 36h11 tags on a white panel on the top (companion.core.markers reads them): sizes of the
+    # black border's outer edge and centres (forward, right) from the top's centre, in the deck's frame.
+    markers: bool = False
+    marker_large_id: int = 0
+    marker_large_size_m: float = 0.30
+    marker_large_centre_m: tuple[float, float] = (0.0, 0.24)
+    marker_small_id: int = 1
+    marker_small_size_m: float = 0.10
+    marker_small_centre_m: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True)

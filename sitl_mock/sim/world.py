@@ -53,6 +53,7 @@ class Touchdown:
     on_deck: bool                         # centre inside the deck's footprint
     v_down_mps: float                     # vertical speed relative to the surface at contact
     crashed: bool
+    yaw_from_deck_rad: float = 0.0        # the drone's heading relative to the deck's (-pi..pi)
 
 
 class World:
@@ -151,7 +152,7 @@ class World:
         self.touchdowns.append(Touchdown(
             t=self.t, surface="deck" if on_deck else "ground", p_world=tuple(s.p_world),
             offset_deck_m=(fwd, right), on_deck=on_deck, v_down_mps=v_down,
-            crashed=v_down > self.config.crash_speed_mps,
+            crashed=v_down > self.config.crash_speed_mps, yaw_from_deck_rad=wrap_pi(s.yaw - d.yaw),
         ))
         if on_deck:
             self.contact = "deck"
