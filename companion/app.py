@@ -259,7 +259,7 @@ class Service:
             t = frame.t if fresh else now
             telemetry = link.telemetry_at(t)
             inputs = StepInputs(t, telemetry, self._health(link, now), frame.image if fresh else None,
-                                self._operator_commands(link))
+                                self._operator_commands(link), frame_latency_s=max(now - t, 0.0))
             start = time.monotonic()
             decision = await loop.run_in_executor(self._vision, self.supervisor.step, inputs)
             self._alive_mono = time.monotonic()

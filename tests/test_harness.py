@@ -36,7 +36,8 @@ TOUCHDOWN_ERROR_MAX_M = 0.25
 ONE_CYCLE = CycleConfig(attempts=1, land_after_s=6.0, land_after="takeoff", rest_s=1.0)
 TABLE2_KEYS = {"total_test_time_s", "attempts", "successful_landings", "relocalizations", "max_abs_error_x_m",
                "mae_x_m", "max_abs_error_y_m", "mae_y_m", "first_try_success_rate", "touchdown_error_mean_m",
-               "touchdown_error_max_m", "sim_time_s", "wall_time_s"}
+               "touchdown_error_max_m", "sim_time_s", "wall_time_s", "mae_tracking_x_m", "mae_tracking_y_m",
+               "mae_takeoff_x_m", "mae_takeoff_y_m"}
 
 
 def ugv_scenario(**ugv) -> Scenario:
@@ -120,6 +121,14 @@ def test_lands_on_a_platform_moving_in_a_straight_line(default_config):
 def test_lands_on_a_platform_moving_in_a_circle(circular_flight):
     assert_landed_on_deck(circular_flight)
     assert circular_flight.relocalizations == 0
+
+
+def test_the_tracking_error_leaves_out_the_takeoff_climb(circular_flight):
+    """NAV_TAKEOFF holds a world position while the deck drives on, so the climb's error is the larger."""
+    r = circular_flight
+    assert r.tracking_errors.n > 0 and r.takeoff_errors.n > 0
+    assert r.tracking_errors.n + r.takeoff_errors.n == r.errors.n
+    assert r.takeoff_errors.mae_x > r.tracking_errors.mae_x
 
 
 def test_campaign_summary_has_the_table2_keys(circular_flight):

@@ -74,3 +74,38 @@ def test_estimate_propagates_to_the_asked_time():
 def test_invalid_target_index_is_refused():
     with pytest.raises(ValueError, match="target_index"):
         PredictionConfig(target_index=3)
+
+
+def _feed_circle(pred, v=0.7, w=0.07, seconds=30.0, rate=30.0, noise=0.05, seed=0):
+    """The deck on a circle (speed v, turn rate w) measured with noise; returns the last time."""
+    rng = np.random.default_rng(seed)
+    radius, t = v / w, 0.0
+    for _ in range(int(seconds * rate)):
+        t += 1 / rate
+        p = (radius * np.sin(w * t), radius * (1 - np.cos(w * t)))
+        pred.update(t, (p[0] + noise * rng.standard_normal(), p[1] + noise * rng.standard_normal()))
+    return t
+
+
+def test_the_acceleration_model_predicts_a_turning_decks_velocity_ahead_better_than_constant_velocity():
+    v, w, lead = 0.7, 0.07, 0.6
+    errors = {}
+    # q: the acceleration's variance for constant velocity, the jerk's for constant acceleration (a circle's jerk
+    # is v w^2 = 0.003 m/s^3; over 5 seeds the acceleration's error is 0.10 m/s^2 at q = 0.01, 0.022 at 0.001).
+    for model, q in (("constant_velocity", 0.5), ("constant_acceleration", 0.001)):
+        pred = PlatformPredictor(PredictionConfig(q_model="white_noise", q=q, r=0.01, motion_model=model))
+        t = _feed_circle(pred, v, w)
+        truth = (v * np.cos(w * (t + lead)), v * np.sin(w * (t + lead)))
+        est = pred.estimate(t)
+        errors[model] = float(np.hypot(*(np.subtract(est.velocity_after(lead), truth))))
+        if model == "constant_acceleration":
+            centripetal = (-v * w * np.sin(w * t), v * w * np.cos(w * t))       # v^2 / r towards the centre
+            assert np.hypot(*np.subtract(est.a_world, centripetal)) < 0.75 * v * w
+    assert errors["constant_acceleration"] < errors["constant_velocity"]
+
+
+def test_the_acceleration_model_needs_the_white_noise_process_model():
+    with pytest.raises(ValueError, match="white_noise"):
+        PredictionConfig(motion_model="constant_acceleration", q_model="constant")
+    with pytest.raises(ValueError, match="motion_model"):
+        PredictionConfig(motion_model="turning")

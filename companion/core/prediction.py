@@ -1,6 +1,9 @@
-"""Where the platform is and will be: a constant-velocity Kalman filter in the world frame (section 3.3.2).
+"""Where the platform is and will be: a Kalman filter in the world frame (section 3.3.2).
 
-State [x, y, vx, vy] in local NED (north, east). The paper's settings: time
+State [x, y, vx, vy] in local NED (north, east): constant velocity, as the
+paper. A turning deck accelerates, which a constant-velocity model lags; the
+`constant_acceleration` model adds [ax, ay] (driven by white jerk), so that
+the velocity can be predicted to the time a command takes effect. The paper's settings: time
 step 0.1 s, path time 0.1 s (so the path holds the current position and one
 prediction 0.1 s ahead), Q = 2 I and R = 2 I (eq. 10). The filter runs on
 the real time between measurements. Optional robustness (default config):
@@ -17,6 +20,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 Q_MODELS = ("constant", "white_noise")
+MOTION_MODELS = ("constant_velocity", "constant_acceleration")
 
 
 @dataclass(frozen=True)
@@ -31,8 +35,14 @@ class PredictionConfig:
     initial_velocity_var: float = 1.0
     gate_sigma: float = 0.0             # reject a measurement this many sigmas away; 0 disables (paper)
     reset_after_s: float = 0.0          # re-initialise when no measurement for this long; 0: never (paper)
+    motion_model: str = "constant_velocity"   # paper; constant_acceleration: q is then the jerk's variance
+    initial_acceleration_var: float = 0.25
 
     def __post_init__(self) -> None:
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model: {self.motion_model!r} is not one of {', '.join(MOTION_MODELS)}")
+        if self.motion_model == "constant_acceleration" and self.q_model != "white_noise":
+            raise ValueError("motion_model constant_acceleration needs q_model white_noise (q: the jerk's variance)")
         if self.q_model not in Q_MODELS:
             raise ValueError(f"q_model: {self.q_model!r} is not one of {', '.join(Q_MODELS)}")
         if self.time_step_s <= 0 or self.path_time_s < 0:
@@ -49,10 +59,17 @@ class PlatformEstimate:
     v_world: tuple[float, float]          # velocity
     path_world: tuple[tuple[float, float], ...]   # path[k] = position k * time_step ahead
     target_world: tuple[float, float]     # the path point the controller chases
+    a_world: tuple[float, float] = (0.0, 0.0)   # acceleration (constant_acceleration; else 0)
+
+    def velocity_after(self, lead_s: float) -> tuple[float, float]:
+        """The velocity lead_s after t, as the motion model predicts it."""
+        return self.v_world[0] + lead_s * self.a_world[0], self.v_world[1] + lead_s * self.a_world[1]
 
 
-def _F(dt: float) -> np.ndarray:
-    return np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+def _F(dt: float, order: int = 2) -> np.ndarray:
+    """Transition over dt of the state [x, y, vx, vy(, ax, ay)]: order 2 (constant velocity) or 3."""
+    per_axis = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])[:order, :order]
+    return np.kron(per_axis, np.eye(2))
 
 
 class PlatformPredictor:
@@ -63,6 +80,7 @@ class PlatformPredictor:
         self.kf: KalmanFilter | None = None
         self.t_last: float | None = None
         self.rejected = 0
+        self._order = 3 if config.motion_model == "constant_acceleration" else 2
 
     def reset(self) -> None:
         self.kf, self.t_last = None, None
@@ -70,12 +88,9 @@ class PlatformPredictor:
     def _Q(self, dt: float) -> np.ndarray:
         c = self.config
         if c.q_model == "constant":
-            return c.q * np.eye(4)
-        q1 = Q_discrete_white_noise(dim=2, dt=dt, var=c.q)       # per axis: [pos, vel]
-        Q = np.zeros((4, 4))
-        Q[np.ix_([0, 2], [0, 2])] = q1
-        Q[np.ix_([1, 3], [1, 3])] = q1
-        return Q
+            return c.q * np.eye(2 * self._order)
+        # Per axis [pos, vel(, acc)], interleaved over the axes as the state is: x, y, vx, vy, ...
+        return np.kron(Q_discrete_white_noise(dim=self._order, dt=dt, var=c.q), np.eye(2))
 
     def update(self, t: float, p_world_xy: tuple[float, float]) -> bool:
         """Fuse one measurement of the platform's (north, east); False if it was gated out."""
@@ -83,16 +98,19 @@ class PlatformPredictor:
         if self.kf is not None and c.reset_after_s > 0 and t - self.t_last > c.reset_after_s:
             self.reset()
         if self.kf is None:
-            kf = KalmanFilter(dim_x=4, dim_z=2)
-            kf.x = np.array([p_world_xy[0], p_world_xy[1], 0.0, 0.0])
-            kf.P = np.diag([c.r, c.r, c.initial_velocity_var, c.initial_velocity_var])
-            kf.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+            n = 2 * self._order
+            kf = KalmanFilter(dim_x=n, dim_z=2)
+            kf.x = np.zeros(n)
+            kf.x[:2] = p_world_xy
+            kf.P = np.diag([c.r, c.r, c.initial_velocity_var, c.initial_velocity_var,
+                            c.initial_acceleration_var, c.initial_acceleration_var][:n])
+            kf.H = np.eye(2, n)
             kf.R = c.r * np.eye(2)
             self.kf, self.t_last = kf, t
             return True
         dt = max(t - self.t_last, 1e-3)
         kf = self.kf
-        kf.F, kf.Q = _F(dt), self._Q(dt)
+        kf.F, kf.Q = _F(dt, self._order), self._Q(dt)
         kf.predict()
         self.t_last = t
         z = np.array(p_world_xy, dtype=float)
@@ -110,7 +128,8 @@ class PlatformPredictor:
         if self.kf is None:
             return None
         c = self.config
-        x = _F(max(t - self.t_last, 0.0)) @ self.kf.x
+        x = _F(max(t - self.t_last, 0.0), self._order) @ self.kf.x
         steps = int(round(c.path_time_s / c.time_step_s))
-        path = tuple((x[0] + k * c.time_step_s * x[2], x[1] + k * c.time_step_s * x[3]) for k in range(steps + 1))
-        return PlatformEstimate(t, (x[0], x[1]), (x[2], x[3]), path, path[c.target_index])
+        path = tuple(tuple(float(v) for v in (_F(k * c.time_step_s, self._order) @ x)[:2]) for k in range(steps + 1))
+        a = (float(x[4]), float(x[5])) if self._order == 3 else (0.0, 0.0)
+        return PlatformEstimate(t, (float(x[0]), float(x[1])), (float(x[2]), float(x[3])), path, path[c.target_index], a)

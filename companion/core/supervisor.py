@@ -104,6 +104,7 @@ class StepInputs:
     health: Health
     frame: np.ndarray | None = None              # BGR, new since the last step; None: no new frame
     commands: tuple[OperatorCommand, ...] = ()
+    frame_latency_s: float = 0.0                 # the frame's age at this step: now - its capture time
 
 
 # -- what goes out ---------------------------------------------------------------------------------
@@ -221,7 +222,8 @@ class Supervisor:
         if self.cycles is not None:
             signals |= self._cycle_signals(x)
         before = self.state
-        command = self.pipeline.step(Observation(t, tel, x.frame, signals=frozenset(signals)))
+        command = self.pipeline.step(Observation(t, tel, x.frame, signals=frozenset(signals),
+                                                 latency_s=x.frame_latency_s))
         if command.state != before:
             self._touched_down = before == State.LANDING and command.state == State.LANDED
         if self.cycles is not None:

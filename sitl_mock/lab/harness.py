@@ -265,6 +265,9 @@ class FlightResult:
     (world.contact is None): the rests on the deck between attempts, where
     the error is the fixed offset of the touchdown and the drone does not
     fly, are left out, since counting them would flatter the MAE.
+    `tracking_errors` keeps only the frames from the first TRACKING to the
+    touchdown (so not the takeoff climb, where NAV_TAKEOFF holds a world
+    position while the deck drives away); `takeoff_errors` the climb alone.
     """
 
     attempts: tuple[AttemptResult, ...]
@@ -278,6 +281,8 @@ class FlightResult:
     rejected_requests: int
     frames: int
     trace: tuple[LogRow, ...] = ()
+    tracking_errors: ErrorStats = dataclasses.field(default_factory=ErrorStats)
+    takeoff_errors: ErrorStats = dataclasses.field(default_factory=ErrorStats)
 
     @property
     def successful_landings(self) -> int:
@@ -304,6 +309,10 @@ class FlightResult:
             "mae_x_m": float(self.errors.mae_x),
             "max_abs_error_y_m": float(self.errors.max_abs_y),
             "mae_y_m": float(self.errors.mae_y),
+            "mae_tracking_x_m": float(self.tracking_errors.mae_x),
+            "mae_tracking_y_m": float(self.tracking_errors.mae_y),
+            "mae_takeoff_x_m": float(self.takeoff_errors.mae_x),
+            "mae_takeoff_y_m": float(self.takeoff_errors.mae_y),
             "first_try_success_rate": self.first_try_success_rate,
             "touchdown_error_mean_m": sum(td) / len(td) if td else math.nan,
             "touchdown_error_max_m": max(td) if td else math.nan,
@@ -334,6 +343,8 @@ class LockstepFlight:
         self.link = CommandLink(self.autopilot, link_latency_s)
         self.judge = AttemptJudge(self.world, self.mission)
         self.errors = ErrorStats()
+        self.tracking_errors = ErrorStats()
+        self.takeoff_errors = ErrorStats()
         self.max_sim_s = max_sim_s
         self.physics_dt_s = physics_dt_s
         self.settle_s = settle_s
@@ -378,7 +389,8 @@ class LockstepFlight:
 
     def _companion_step(self, frame: CapturedFrame) -> None:
         t = frame.t_capture_s
-        inputs = StepInputs(t, self.telemetry.history.at(t), self.telemetry.health(self.world.t), frame.frame)
+        inputs = StepInputs(t, self.telemetry.history.at(t), self.telemetry.health(self.world.t), frame.frame,
+                            frame_latency_s=self.world.t - t)
         decision = self.supervisor.step(inputs)
         self.relocalizations += sum(c.after == State.RELOCALIZING for c in decision.transitions)
         self.state = decision.state
@@ -391,6 +403,8 @@ class LockstepFlight:
         truth = self._truth_at_capture.pop(frame.seq)
         if truth.airborne:
             self.errors.add(truth.error_x, truth.error_y)
+            phase = self.takeoff_errors if self.state == State.TAKING_OFF else self.tracking_errors
+            phase.add(truth.error_x, truth.error_y)
         if self._log or self._trace is not None:
             row = _log_row(truth, decision)
             if self._log:
@@ -427,6 +441,8 @@ class LockstepFlight:
             wall_time_s=time.perf_counter() - self._wall0,
             relocalizations=self.relocalizations,
             errors=dataclasses.replace(self.errors),
+            tracking_errors=dataclasses.replace(self.tracking_errors),
+            takeoff_errors=dataclasses.replace(self.takeoff_errors),
             ground_touchdowns=sum(td.surface == "ground" for td in tds),
             crashes=sum(td.crashed for td in tds),
             rejected_requests=len(self.link.rejected),
