@@ -21,7 +21,6 @@ touchdowns off the deck.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
