@@ -356,6 +356,16 @@ def test_distractor_is_drawn_on_the_ground():
     assert len(xs) == pytest.approx((0.8 * F_PX / 4.0) ** 2, rel=0.06)
 
 
+def test_a_strip_distractor_is_aspect_times_as_wide_across_its_heading():
+    strip = GroundDistractor(north_m=0.0, east_m=0.0, size_m=0.8, yaw_rad=0.0, aspect=2.0)
+    cam = DownwardCamera(CameraConfig(noise_std=0.0, distractor=strip), seed=3)
+    img = cam.render([0.0, 0.0, -4.0], 0.0, 0.0, 0.0, NO_PLATFORM)
+    ys, xs = np.nonzero(red_mask(img))
+    # Heading north: 0.8 m along the image's v axis, 1.6 m along u.
+    assert (xs.max() - xs.min()) / (ys.max() - ys.min()) == pytest.approx(2.0, rel=0.05)
+    assert len(xs) == pytest.approx(2.0 * (0.8 * F_PX / 4.0) ** 2, rel=0.06)
+
+
 def test_unknown_texture_is_rejected():
     with pytest.raises(ValueError):
         CameraConfig(ground_texture="lava")

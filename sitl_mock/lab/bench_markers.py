@@ -17,7 +17,9 @@ so that it passes through the view while the drone tracks the deck. Per tarp
 size and red, for `default` (colour, the plain deck) and `markers` (fused, the
 marker deck): how often the tracked estimate is captured by the tarp (0.5 s or
 more within 0.6 m of the tarp's centre and 1 m or more from the deck's), and
-touchdowns off the deck.
+touchdowns off the deck. Tarps: 0.5, 1.0 and 2.0 m squares and a 1 x 2 m
+strip in the deck's red, and 1 m squares in a darker and an orange red, each
+turned 0.3 rad; two seeds each.
 """
 from __future__ import annotations
 
@@ -42,8 +44,11 @@ from sitl_mock.sim.world import WorldConfig
 HEIGHTS_M = (0.3, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
 _FRAMES_PER_HEIGHT = 32
 _DECK_TOP_M = PlatformConfig().height_m
-TARP_SIZES_M = (0.5, 1.0, 2.0)
-TARP_REDS_BGR = {"deck red": (30, 30, 200), "dark red": (25, 25, 140), "orange red": (30, 70, 220)}
+DECK_RED, DARK_RED, ORANGE_RED = (30, 30, 200), (25, 25, 140), (30, 70, 220)
+# (name, size along, aspect, colour): the deck's size and red, smaller, larger, a strip, other reds.
+TARPS = (("0.5 m square, deck red", 0.5, 1.0, DECK_RED), ("1.0 m square, deck red", 1.0, 1.0, DECK_RED),
+         ("2.0 m square, deck red", 2.0, 1.0, DECK_RED), ("1.0 x 2.0 m, deck red", 1.0, 2.0, DECK_RED),
+         ("1.0 m square, dark red", 1.0, 1.0, DARK_RED), ("1.0 m square, orange red", 1.0, 1.0, ORANGE_RED))
 TARP_AT_NE = (8.0, 1.4)
 _CAPTURE_RADIUS_M, _CAPTURE_CLEAR_M, _CAPTURE_S = 0.6, 1.0, 0.5
 
@@ -131,32 +136,31 @@ def _captured(rows, tarp_ne: tuple[float, float]) -> bool:
     return False
 
 
-def bench_tarps(seeds: tuple[int, ...] = (1, 2, 3)) -> list[dict]:
+def bench_tarps(seeds: tuple[int, ...] = (1, 2)) -> list[dict]:
     cycles = CycleConfig(attempts=1, land_after_s=14.0, land_after="takeoff", rest_s=1.0)
     configs = {"default": (load_config("default"), False), "markers": (load_config("markers"), True)}
     rows = []
-    for red_name, bgr in TARP_REDS_BGR.items():
-        for size in TARP_SIZES_M:
-            tarp = GroundDistractor(*TARP_AT_NE, size_m=size, yaw_rad=0.3, color_bgr=bgr)
-            for name, (config, markers) in configs.items():
-                captures = off_deck = landed = 0
-                for seed in seeds:
-                    scenario = Scenario(world=WorldConfig(ugv=UgvConfig(trajectory="linear", v_mps=0.5),
-                                                          platform=PlatformConfig(markers=markers)),
-                                        camera=CameraConfig(distractor=tarp))
-                    result = run_flight(scenario, config, cycles, seed=seed, max_sim_s=45.0, keep_trace=True)
-                    captures += _captured(result.trace, TARP_AT_NE)
-                    off_deck += result.ground_touchdowns
-                    landed += sum(a.success for a in result.attempts)
-                rows.append({"red": red_name, "size_m": size, "config": name, "flights": len(seeds),
-                             "captured": captures, "off_deck": off_deck, "landed": landed})
+    for tarp_name, size, aspect, bgr in TARPS:
+        tarp = GroundDistractor(*TARP_AT_NE, size_m=size, yaw_rad=0.3, color_bgr=bgr, aspect=aspect)
+        for name, (config, markers) in configs.items():
+            captures = off_deck = landed = 0
+            for seed in seeds:
+                scenario = Scenario(world=WorldConfig(ugv=UgvConfig(trajectory="linear", v_mps=0.5),
+                                                      platform=PlatformConfig(markers=markers)),
+                                    camera=CameraConfig(distractor=tarp))
+                result = run_flight(scenario, config, cycles, seed=seed, max_sim_s=45.0, keep_trace=True)
+                captures += _captured(result.trace, TARP_AT_NE)
+                off_deck += result.ground_touchdowns
+                landed += sum(a.success for a in result.attempts)
+            rows.append({"tarp": tarp_name, "config": name, "flights": len(seeds),
+                         "captured": captures, "off_deck": off_deck, "landed": landed})
     return rows
 
 
 def format_tarps(rows: list[dict]) -> str:
-    out = [f"{'tarp':>10s} {'size':>5s} {'config':>8s} {'captured':>9s} {'off deck':>9s} {'landed':>7s}"]
+    out = [f"{'tarp':>26s} {'config':>8s} {'captured':>9s} {'off deck':>9s} {'landed':>7s}"]
     for r in rows:
-        out.append(f"{r['red']:>10s} {r['size_m']:5.1f} {r['config']:>8s} {r['captured']:5d}/{r['flights']:<3d} "
+        out.append(f"{r['tarp']:>26s} {r['config']:>8s} {r['captured']:5d}/{r['flights']:<3d} "
                    f"{r['off_deck']:9d} {r['landed']:4d}/{r['flights']}")
     return "\n".join(out)
 

@@ -53,18 +53,23 @@ _PANEL_WHITE, _PANEL_BLACK = 235, 25
 
 @dataclass(frozen=True)
 class GroundDistractor:
-    """A flat coloured square lying on the ground, e.g. a red tarp to tempt the deck detector."""
+    """A flat coloured rectangle lying on the ground, e.g. a red tarp to tempt the deck detector: size_m along its
+    heading, size_m * aspect across it."""
 
     north_m: float
     east_m: float
     size_m: float = 1.0
     yaw_rad: float = 0.0
     color_bgr: tuple[int, int, int] = (40, 40, 190)
+    aspect: float = 1.0
 
     def corners_world(self) -> np.ndarray:
         """4x3 corners in world NED, on the ground plane."""
         pose = PlatformPose(self.north_m, self.east_m, self.yaw_rad, height_m=0.0)
-        return pose.corners_world(self.size_m)
+        square = pose.corners_world(self.size_m)
+        centre = np.array([self.north_m, self.east_m, 0.0])
+        across = np.array([-math.sin(self.yaw_rad), math.cos(self.yaw_rad), 0.0])
+        return square + np.outer((square - centre) @ across, across) * (self.aspect - 1.0)
 
 
 @dataclass(frozen=True)
