@@ -23,6 +23,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import os
 import resource
 import signal as signals
 import sys
@@ -45,6 +46,7 @@ from companion.core.supervisor import Decision, Health, OperatorCommand, Severit
 from companion.flight_log import BackgroundRecorder, FlightLog, Recorder, RecordingError
 from companion.mavlink.connection import LinkError, parse_connection
 from companion.mavlink.link import MavlinkLink, OperatorSignal
+from companion.mavlink.signing import Signing, SigningError, SigningState
 
 log = logging.getLogger("companion")
 
@@ -94,6 +96,7 @@ class Service:
         s = config.service
         self.handle_signals = handle_signals        # SIGINT/SIGTERM; only in the main thread
         self.connect = connect
+        self.signing = _signing(s.link.signing)
         self.camera_config = dataclasses.replace(s.camera, source=camera_source)
         cycle_config = config.cycles if cycles is None else dataclasses.replace(config.cycles, attempts=cycles)
         self.supervisor = Supervisor(config, s.safety, CycleMission(cycle_config) if mission == "cycles" else None)
@@ -173,7 +176,7 @@ class Service:
         deadline = loop.time() + s.connect_timeout_s
         while not self._stop.is_set():
             link = MavlinkLink(self.connect, source_component=s.component_id, ack_timeout_s=s.ack_timeout_s,
-                               command_attempts=s.command_attempts)
+                               command_attempts=s.command_attempts, signing=self.signing)
             try:
                 await link.connect(timeout_s=max(1.0, min(5.0, deadline - loop.time())))
                 await link.request_streams()
@@ -407,6 +410,18 @@ class Service:
         touchdowns = sum(1 for a in attempts if a.outcome == "touchdown")
         print(f"mission: {len(attempts)} attempts, {touchdowns} touchdowns, "
               f"{self.stats.relocalizations} re-localizations", flush=True)
+
+
+def _signing(settings) -> Signing | None:
+    """The key, read once, and a state file that can be read and written; SigningError before any flight."""
+    if settings is None:
+        return None
+    signing = Signing.from_settings(settings)
+    SigningState.read(signing.state_file)
+    folder = signing.state_file.resolve().parent
+    if not os.access(folder, os.W_OK):
+        raise SigningError(f"signing state {signing.state_file}: cannot write in {folder}")
+    return signing
 
 
 def run_service(args) -> int:

@@ -75,6 +75,12 @@ def _mavlink_id(text: str) -> int:
     return int(text)
 
 
+def _mavlink_link_id(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 255:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a signing link id (0..255)")
+    return int(text)
+
+
 def _board(text: str) -> tuple[int, int]:
     match = re.fullmatch(r"(\d+)[xX](\d+)", text)
     # findChessboardCorners needs more than two inner corners each way.
@@ -106,16 +112,18 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def _cmd_signal(args: argparse.Namespace) -> int:
     from companion.mavlink.connection import LinkError, parse_connection
+    from companion.mavlink.signing import Signing, load_key
     from companion.signal import send_signal
 
     try:
         parse_connection(args.connect)
+        signing = Signing(load_key(args.signing_key), args.signing_link_id) if args.signing_key else None
     except LinkError as exc:
         _error(args, exc)
         return EXIT_USAGE
     try:
         result = asyncio.run(send_signal(args.connect, args.signal, args.target_system,
-                                         args.target_component, args.timeout))
+                                         args.target_component, args.timeout, signing=signing))
     except LinkError as exc:
         _error(args, exc)
         return EXIT_FAILED
@@ -249,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the companion's component id (default: %(default)s)")
     signal.add_argument("--timeout", type=_positive_float, default=5.0, metavar="S",
                         help="seconds to wait for the autopilot, and then for the answer (default: %(default)s)")
+    signal.add_argument("--signing-key", metavar="FILE",
+                        help="sign with this key file (32 bytes, or 64 hex digits; mode 600), as a signed "
+                             "companion requires")
+    signal.add_argument("--signing-link-id", type=_mavlink_link_id, default=2, metavar="N",
+                        help="the link id in the signatures, distinct from the companion's (default: %(default)s)")
 
     detect = command("detect", "run the deck detector on camera frames and write annotated PNGs", _cmd_detect)
     detect.add_argument("--camera", required=True, metavar="SRC", help=source_help)

@@ -12,6 +12,7 @@ from companion.camera import CameraSourceConfig
 from companion.core.config import require_positive
 from companion.core.supervisor import SafetySettings
 from companion.mavlink.connection import DEFAULT_COMPONENT, DEFAULT_CONNECTION
+from companion.mavlink.signing import SigningSettings
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class LinkSettings:
     connect_timeout_s: float = 60.0           # give up (exit 1, systemd restarts us) after this long
     ack_timeout_s: float = 1.0
     command_attempts: int = 3
+    signing: SigningSettings | None = None    # MAVLink 2 signing; absent: off (README "Signing")
 
     def __post_init__(self) -> None:
         if not 1 <= self.component_id <= 255:

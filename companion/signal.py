@@ -8,6 +8,7 @@ router), which passes it on, and waits for the companion's COMMAND_ACK.
 from __future__ import annotations
 
 from companion.mavlink.link import DEFAULT_COMPONENT, OPERATOR_COMMANDS, CommandResult, MavlinkLink
+from companion.mavlink.signing import Signing
 
 SIGNALS = {name: command for command, name in OPERATOR_COMMANDS.items()}
 
@@ -20,15 +21,17 @@ ATTEMPTS = 3
 
 async def send_signal(connect: str, name: str, target_system: int | None = None,
                       target_component: int = DEFAULT_COMPONENT, timeout_s: float = 5.0,
-                      source: tuple[int, int] = (SOURCE_SYSTEM, SOURCE_COMPONENT)) -> CommandResult:
+                      source: tuple[int, int] = (SOURCE_SYSTEM, SOURCE_COMPONENT),
+                      signing: Signing | None = None) -> CommandResult:
     """Send signal `name` to (target_system, target_component) and return the companion's answer.
 
     target_system None is the autopilot's system id, which the companion adopts. timeout_s bounds
     the wait for the autopilot's heartbeat, and then again the wait for the answer (ATTEMPTS sends).
-    LinkError (CommandTimeout if nobody answers) when the signal cannot be delivered.
+    LinkError (CommandTimeout if nobody answers) when the signal cannot be delivered. With signing, the
+    command goes out after the autopilot's first signed heartbeat, so it carries the autopilot's timestamp.
     """
     link = MavlinkLink(connect, source_system=source[0], source_component=source[1],
-                       ack_timeout_s=timeout_s / ATTEMPTS, command_attempts=ATTEMPTS)
+                       ack_timeout_s=timeout_s / ATTEMPTS, command_attempts=ATTEMPTS, signing=signing)
     try:
         await link.connect(timeout_s)
         # MavlinkLink sends commands, and takes their acks, only from its target; it has no public way to

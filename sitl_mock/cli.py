@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import sys
 
+from companion.mavlink.signing import SigningError, load_key
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
 from sitl_mock.lab.scenarios import ScenarioError, load_scenario
@@ -96,9 +97,10 @@ def frame_port_from_args(args: argparse.Namespace) -> int | None:
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         scenario = scenario_from_args(args)
+        key = load_key(args.signing_key) if args.signing_key else None
         runner = Runner(scenario, speedup=args.speedup, endpoints=args.mavlink or DEFAULT_ENDPOINTS,
-                        frame_port=frame_port_from_args(args))
-    except ScenarioError as exc:
+                        frame_port=frame_port_from_args(args), signing_key=key)
+    except (ScenarioError, SigningError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -118,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     run = commands.add_parser("run", help="serve the simulated vehicle over MAVLink (the default)")
     add_run_arguments(run)
+    run.add_argument("--signing-key", metavar="FILE",
+                     help="sign and check MAVLink 2 with this key file (32 bytes, or 64 hex digits; mode 600); "
+                          "the first endpoint (SERIAL0) still takes unsigned messages, as ArduPilot's does")
     run.set_defaults(func=cmd_run)
     demo = commands.add_parser("demo", help="the mock and `companion run` as two processes over MAVLink: "
                                             "takeoff-track-land cycles on the circle, judged by ground truth")

@@ -5,6 +5,10 @@ go silent (a radio dropout) and, when asked for, camera frames through a relay t
 camera). A ground
 station's view of the mock comes from its second MAVLink port; signals go through companion.signal, as
 `companion signal` sends them.
+
+Signed (signing_key given): the mock signs and checks with that key and has three ports, as a signed
+ArduPilot is set up: SERIAL0 (unsigned still accepted there, `serial0_url`), SERIAL1 for the companion
+(through the relay) and SERIAL2 for the ground station (`gcs_url`), whose signals are signed with link id 2.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from companion.app import Service
 from companion.config import load_config
 from companion.mavlink.connection import LinkError
 from companion.mavlink.link import MavlinkLink
+from companion.mavlink.signing import Signing, SigningSettings, load_key
 from companion.signal import send_signal
 from sitl_mock.wire.runner import Runner
 from sitl_mock.sim.scenario import Scenario
@@ -116,21 +121,30 @@ class Rig:
 
     def __init__(self, scenario: Scenario | None = None, config: str = "sim", speedup: float = SPEEDUP,
                  service_changes: dict | None = None, mission: str = "wait", cycles: int | None = None,
-                 log_dir=None, frame_relay: bool = False, service: bool = True):
+                 log_dir=None, frame_relay: bool = False, service: bool = True, signing_key: Path | None = None):
         scenario = scenario or Scenario()
         scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=TEST_CAMERA_HZ))
-        self.runner = Runner(scenario, speedup=speedup,
-                             endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"], frame_port=0)
+        self._tmp = tempfile.TemporaryDirectory(prefix="rig-logs-")
+        key = load_key(signing_key) if signing_key is not None else None
+        self.gcs_signing = Signing(key, link_id=2) if key is not None else None
+        self.runner = Runner(scenario, speedup=speedup, endpoints=["tcpin:127.0.0.1:0"] * (3 if key else 2),
+                             frame_port=0, signing_key=key)
         self.runner.start()
-        self.mavlink = Relay(("127.0.0.1", self.runner.server.tcp_ports[0]))
+        ports = self.runner.server.tcp_ports
+        self.serial0_url = f"tcp:127.0.0.1:{ports[0]}"
+        self.mavlink = Relay(("127.0.0.1", ports[1 if key else 0]))
         self.frames = Relay(self.runner.frame_address) if frame_relay else None
-        self.gcs_url = f"tcp:127.0.0.1:{self.runner.server.tcp_ports[1]}"
+        self.gcs_url = f"tcp:127.0.0.1:{ports[-1]}"
+        service_changes = dict(service_changes or {})
+        if key is not None:
+            self.signing_state = Path(self._tmp.name) / "signing-state.json"
+            service_changes["link"] = {**service_changes.get("link", {}), "signing": SigningSettings(
+                str(signing_key), str(self.signing_state), link_id=1, persist_period_s=1.0)}
         c = load_config(config)
-        for section, changes in (service_changes or {}).items():
+        for section, changes in service_changes.items():
             c = dataclasses.replace(c, service=dataclasses.replace(
                 c.service, **{section: dataclasses.replace(getattr(c.service, section), **changes)}))
         self.config = c
-        self._tmp = tempfile.TemporaryDirectory(prefix="rig-logs-")
         self.log_dir = log_dir or Path(self._tmp.name)
         self.mission, self.cycles = mission, cycles
         self.service: Service | None = None
@@ -173,8 +187,10 @@ class Rig:
                    "--log-dir", str(self.log_dir)]
         return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
-    def signal(self, name: str, timeout_s: float = 5.0, source: tuple[int, int] = (255, 190)):
-        return asyncio.run(send_signal(self.gcs_url, name, timeout_s=timeout_s, source=source))
+    def signal(self, name: str, timeout_s: float = 5.0, source: tuple[int, int] = (255, 190),
+               signed: bool = True, url: str | None = None):
+        return asyncio.run(send_signal(url or self.gcs_url, name, timeout_s=timeout_s, source=source,
+                                       signing=self.gcs_signing if signed else None))
 
     def signal_quietly(self, name: str) -> str | None:
         """The answer's MAV_RESULT name, or None if nobody answered (yet)."""
@@ -186,7 +202,7 @@ class Rig:
     def gcs(self, action):
         """action(link) on a ground station's link to the mock's second port (a pilot's commands)."""
         async def run():
-            link = MavlinkLink(self.gcs_url, source_system=255, source_component=190)
+            link = MavlinkLink(self.gcs_url, source_system=255, source_component=190, signing=self.gcs_signing)
             try:
                 await link.connect(5.0)
                 return await action(link)

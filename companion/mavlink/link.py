@@ -25,7 +25,16 @@ a COMMAND_ACK) are in wall-clock seconds, because they measure the link and
 not the flight.
 
 Bad input is counted in `LinkCounters` and dropped, never raised: garbage
-bytes, frames that fail their checksum, unknown messages, non-finite values.
+bytes, frames that fail their checksum, unknown messages, non-finite values;
+each kind is logged in one clear line (companion/bad_input.py).
+
+Signing (MAVLink 2, with pymavlink's own): given a `Signing`, every message
+out is signed, and a message in that is unsigned, wrongly signed or replayed
+(its timestamp not newer than the last of its stream) is refused before it is
+decoded, counted by kind and logged. The timestamp rules and the state kept
+across restarts are companion/mavlink/signing.py's. pymavlink's check records a
+stream's timestamp before it checks the signature, so one forged packet with a
+timestamp far ahead would lock the stream out; ours checks the signature first.
 """
 from __future__ import annotations
 
@@ -39,10 +48,13 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from companion.bad_input import BadInputLog
 from companion.mavlink.connection import (DEFAULT_COMPONENT, DEFAULT_CONNECTION, ConnectionSpec, LinkError,
                                           parse_connection)
 from companion.mavlink.telemetry import (Attitude, Battery, Home, LocalPosition, Rangefinder, TelemetryHistory,
                                          Vehicle, rangefinder_reading)
+from companion.mavlink.signing import (Signing, SigningState, UNITS_PER_S, signature_matches, start_timestamp,
+                                      unix_to_timestamp)
 from companion.mavlink.timeline import Timeline
 from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
 from companion.core.pipeline import Telemetry
@@ -54,6 +66,8 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 log = logging.getLogger(__name__)
+# pymavlink logs every signature verdict at INFO ("new stream", "old timestamp"); ours are counted and logged.
+logging.getLogger(mavlink.__name__).setLevel(logging.WARNING)
 
 
 # ArduCopter's custom_mode numbers, as pymavlink knows them (the simulator takes them from there too).
@@ -148,6 +162,21 @@ class LinkCounters:
     heartbeats_missed: int = 0      # expected 1 Hz autopilot heartbeats that did not come
     commands_unsupported: int = 0   # commands for us that we do not take, answered UNSUPPORTED
     autopilot_reboots: int = 0      # the autopilot's clock went back
+    unsigned_refused: int = 0       # signing on: messages without a signature
+    bad_signatures: int = 0         # signing on: signed, but not with our key (or altered)
+    replays_refused: int = 0        # signing on: well signed, but not newer than the last of their stream
+
+
+# What each counter's line in the log says.
+_BAD_INPUT_KINDS = {
+    "garbage_bytes": "bytes outside any MAVLink frame dropped",
+    "bad_frames": "an undecodable MAVLink frame dropped",
+    "unknown_messages": "a message not in the dialect dropped",
+    "bad_values": "telemetry with non-finite values dropped",
+    "unsigned_refused": "an unsigned message refused (signing is on)",
+    "bad_signatures": "a message with a wrong signature refused",
+    "replays_refused": "a replayed (or reordered) signed message refused",
+}
 
 
 def _finite(*values: float) -> bool:
@@ -200,7 +229,7 @@ class MavlinkLink:
 
     def __init__(self, spec: ConnectionSpec | str = DEFAULT_CONNECTION, source_system: int | None = None,
                  source_component: int = DEFAULT_COMPONENT, history_s: float = 2.0,
-                 ack_timeout_s: float = 1.0, command_attempts: int = 3):
+                 ack_timeout_s: float = 1.0, command_attempts: int = 3, signing: Signing | None = None):
         self.spec = spec if isinstance(spec, ConnectionSpec) else parse_connection(spec)
         self.system_id = source_system if source_system is not None else 1
         self._adopt_system_id = source_system is None
@@ -208,6 +237,13 @@ class MavlinkLink:
         self.ack_timeout_s = ack_timeout_s
         self.command_attempts = command_attempts
         self.counters = LinkCounters()
+        self.bad_input = BadInputLog(log, f"MAVLink {self.spec}", self.counters, _BAD_INPUT_KINDS)
+        self.signing = signing
+        # Read now, so that a state file that cannot be used fails the link before it opens.
+        self._signing_state = SigningState.read(signing.state_file) \
+            if signing is not None and signing.state_file is not None else None
+        self._signing_start: tuple[float, int] | None = None    # (monotonic, timestamp) where the clock began
+        self._signing_verdict: str | None = None
         self.timeline = Timeline()
         self.signals: asyncio.Queue[OperatorSignal] = asyncio.Queue()
         self.target: tuple[int, int] | None = None         # the autopilot's (system, component)
@@ -240,6 +276,7 @@ class MavlinkLink:
             "COMMAND_ACK": self._on_command_ack,
             "TIMESYNC": self._on_timesync,
             "STATUSTEXT": self._on_statustext,
+            "SYSTEM_TIME": self._on_system_time,
         }
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -254,6 +291,9 @@ class MavlinkLink:
                 asyncio.to_thread(_open_transport, self.spec, self.system_id, self.component_id), timeout_s)
         except asyncio.TimeoutError:
             raise LinkError(f"cannot open {self.spec} within {timeout_s:g} s") from None
+        if self.signing is not None:
+            self._setup_signing()
+            self._spawn(self._persist_signing_loop())
         self._autopilot_seen = loop.create_future()
         self._start_reader(loop)
         # Heartbeats go out before the autopilot is heard: over udpout that is how it learns of us.
@@ -273,6 +313,8 @@ class MavlinkLink:
         if self._closed_reason is None:
             self._shut(f"link {self.spec} is closed")
         if self._conn is not None:
+            if self.signing is not None:
+                self._persist_signing()
             self._conn.close()
             self._conn = None
 
@@ -322,6 +364,62 @@ class MavlinkLink:
         if self.target is None:
             raise LinkError(f"link {self.spec} has no autopilot yet: await connect() first")
         return conn
+
+    # -- signing --------------------------------------------------------------------------------
+    def _setup_signing(self) -> None:
+        s, state = self.signing, self._signing_state
+        start = start_timestamp(state.timestamp, s.persist_period_s) if state is not None else 0
+        self._signing_start = (time.monotonic(), start)
+        self._conn.setup_signing(s.key, sign_outgoing=True, allow_unsigned_callback=self._refuse_unverified,
+                                 initial_timestamp=start, link_id=s.link_id)
+        mav = self._conn.mav
+        if state is not None:
+            mav.signing.stream_timestamps.update(state.streams)
+        check_timestamp = mav.check_signature
+
+        def check_signature(msgbuf, source_system: int, source_component: int) -> bool:
+            if not signature_matches(s.key, msgbuf):
+                self._signing_verdict = "bad_signatures"
+                return False
+            if not check_timestamp(msgbuf, source_system, source_component):
+                self._signing_verdict = "replays_refused"
+                return False
+            return True
+
+        mav.check_signature = check_signature
+        log.info("MAVLink %s: signing on (link id %d), timestamp starts at %d%s", self.spec, s.link_id, start,
+                 "" if state is not None else " (no saved state: it follows the autopilot's once heard)")
+
+    def _refuse_unverified(self, mav, msg_id: int) -> bool:
+        """pymavlink asks whether to take a message that is unsigned or failed its check: never."""
+        kind, self._signing_verdict = self._signing_verdict or "unsigned_refused", None
+        entry = mavlink.mavlink_map.get(msg_id)
+        self.bad_input.note(kind, f"{entry.msgname if entry is not None else msg_id}")
+        return False
+
+    def _advance_signing_clock(self) -> None:
+        """Our timestamp moves on with the monotonic clock, never behind what pymavlink has made it."""
+        if self._signing_start is None or self._conn is None:
+            return
+        mono0, start = self._signing_start
+        signing = self._conn.mav.signing
+        signing.timestamp = max(signing.timestamp, start + int((time.monotonic() - mono0) * UNITS_PER_S))
+
+    def _persist_signing(self) -> None:
+        if self.signing.state_file is None or self._conn is None:
+            return
+        self._advance_signing_clock()
+        signing = self._conn.mav.signing
+        state = SigningState(signing.timestamp, dict(signing.stream_timestamps))
+        try:
+            state.write(self.signing.state_file)
+        except LinkError as exc:
+            log.error("%s", exc)
+
+    async def _persist_signing_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.signing.persist_period_s)
+            self._persist_signing()
 
     # -- the clock ------------------------------------------------------------------------------
     def autopilot_time(self) -> float:
@@ -422,8 +520,7 @@ class MavlinkLink:
         try:
             messages = self._conn.mav.parse_buffer(data) or []
         except Exception as exc:         # robust parsing should return BAD_DATA instead; count it if not
-            log.debug("MAVLink parser error on %s: %s", self.spec, exc)
-            self.counters.bad_frames += 1
+            self.bad_input.note("bad_frames", f"parser error: {exc}")
             return
         for msg in messages:
             self._dispatch(msg, mono)
@@ -432,12 +529,13 @@ class MavlinkLink:
         c = self.counters
         if isinstance(msg, mavlink.MAVLink_bad_data):
             if msg.reason == "Bad prefix":
-                c.garbage_bytes += len(msg.data)
-            else:
-                c.bad_frames += 1
+                self.bad_input.note("garbage_bytes", f"{len(msg.data)} bytes", len(msg.data))
+            elif msg.reason != "Invalid signature":       # those are counted by _refuse_unverified
+                self.bad_input.note("bad_frames", msg.reason)
             return
         if isinstance(msg, mavlink.MAVLink_unknown):
-            c.unknown_messages += 1
+            self.bad_input.note("unknown_messages", f"message id {msg.get_msgId()} from "
+                                                    f"{msg.get_srcSystem()}/{msg.get_srcComponent()}")
             return
         c.messages_received += 1
         kind = msg.get_type()
@@ -468,6 +566,8 @@ class MavlinkLink:
         log.info("MAVLink %s: autopilot %d/%d", self.spec, *source)
         if self._autopilot_seen is not None and not self._autopilot_seen.done():
             self._autopilot_seen.set_result(source)
+        if self.signing is not None:
+            self._spawn(self._request_message("SYSTEM_TIME"))   # its GPS time, for our signing timestamp
 
     def _clock_sample(self, mono: float, ap_s: float) -> None:
         if self.timeline.add(mono, ap_s):
@@ -490,19 +590,20 @@ class MavlinkLink:
             mavutil.mode_mapping_acm.get(msg.custom_mode, f"MODE_{msg.custom_mode}"),
             self.history.vehicle.landed_state if self.history.vehicle is not None else 0, msg.system_status)
         if armed and not was_armed:
-            self._spawn(self._request_home())
+            # ArduCopter sets home when it arms; ask at once rather than wait for the slow stream.
+            self._spawn(self._request_message("HOME_POSITION"))
 
     def _on_attitude(self, msg, mono: float) -> None:
         values = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if not _finite(*values):
-            self.counters.bad_values += 1
+            self.bad_input.note("bad_values", msg.get_type())
             return
         self.history.attitudes.add(Attitude(msg.time_boot_ms / 1000.0, *values[:3], values[3:]))
 
     def _on_local_position(self, msg, mono: float) -> None:
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         if not _finite(*values):
-            self.counters.bad_values += 1
+            self.bad_input.note("bad_values", msg.get_type())
             return
         self.history.positions.add(LocalPosition(msg.time_boot_ms / 1000.0, values[:3], values[3:]))
 
@@ -531,13 +632,13 @@ class MavlinkLink:
     def _on_ekf_status_report(self, msg, mono: float) -> None:
         variances = (msg.velocity_variance, msg.pos_horiz_variance, msg.pos_vert_variance, msg.compass_variance)
         if not _finite(*variances):
-            self.counters.bad_values += 1
+            self.bad_input.note("bad_values", msg.get_type())
             return
         self.ekf = EkfStatus(self.timeline.at(mono), msg.flags, max(variances))
 
     def _on_home_position(self, msg, mono: float) -> None:
         if not _finite(msg.x, msg.y, msg.z):
-            self.counters.bad_values += 1
+            self.bad_input.note("bad_values", msg.get_type())
             return
         self.history.home = Home(self.timeline.at(mono), (msg.x, msg.y, msg.z))
 
@@ -555,6 +656,12 @@ class MavlinkLink:
             self._timesync_sent.remove(msg.ts1)
             self._clock_sample(mono, msg.tc1 / 1e9)
 
+    def _on_system_time(self, msg, mono: float) -> None:
+        # The autopilot's UTC (from GPS; 0 until it has one): our signing timestamp is never behind it.
+        if self._signing_start is not None and msg.time_unix_usec > 0:
+            signing = self._conn.mav.signing
+            signing.timestamp = max(signing.timestamp, unix_to_timestamp(msg.time_unix_usec / 1e6))
+
     def _on_statustext(self, msg, mono: float) -> None:
         log.info("autopilot says (severity %d): %s", msg.severity, msg.text)
 
@@ -569,6 +676,8 @@ class MavlinkLink:
             self.counters.commands_unsupported += 1
             self.ack_command(msg.command, "UNSUPPORTED", source)
             return
+        if self.signing is not None:
+            self._persist_signing()       # before acting on it: a replay after a crash must find it recorded
         self.signals.put_nowait(OperatorSignal(name, *source, msg.command))
 
     # -- writing ----------------------------------------------------------------------------------
@@ -578,6 +687,7 @@ class MavlinkLink:
             self._send_heartbeat()
 
     def _send_heartbeat(self) -> None:
+        self._advance_signing_clock()
         self._conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                       0, 0, mavlink.MAV_STATE_ACTIVE)
 
@@ -728,9 +838,8 @@ class MavlinkLink:
                                           1e6 / hz if hz > 0 else -1)
                 for name, hz in rates_hz.items()}
 
-    async def _request_home(self) -> None:
-        # ArduCopter sets home when it arms; ask at once rather than wait for the slow stream.
+    async def _request_message(self, name: str) -> None:
         try:
-            await self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+            await self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
         except LinkError as exc:
-            log.warning("HOME_POSITION request failed: %s", exc)
+            log.warning("%s request failed: %s", name, exc)

@@ -15,6 +15,17 @@ Nothing a client sends can stop the server: undecodable bytes, unknown
 messages and messages for other systems are counted in `counters` and
 dropped; messages addressed to another component or system are passed on to
 the other clients, so a ground station can reach the companion computer.
+
+With a signing key (`sitl-mock --signing-key FILE`) it signs everything it
+sends, with its channel's number as link id, and refuses what is unsigned,
+wrongly signed or replayed, as ArduPilot does, with ArduPilot's exception: its
+first channel (SERIAL0, the SITL's TCP port 5760, a USB port on a real board,
+assumed secure) takes unsigned messages too (and, as ArduPilot's callback is
+asked about every message that fails the check, wrongly signed ones), and
+passes them on like any other. A signed setup therefore puts the
+companion on a later channel (SERIAL1 or higher), where signing holds. Its
+timestamp starts from the wall clock, as an autopilot with GPS time does, and
+moves on with simulated time.
 """
 from __future__ import annotations
 
@@ -23,10 +34,12 @@ import logging
 import math
 import selectors
 import socket
+import time
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.mavlink.signing import SIGNING_EPOCH_UNIX_S, UNITS_PER_S, signature_matches
 from sitl_mock.sim.autopilot import (
     FORCE_MAGIC,
     Arm,
@@ -141,6 +154,9 @@ class ServerCounters:
     unhandled: int = 0             # for us, but nothing this autopilot acts on
     bad_values: int = 0            # commands or setpoints with unusable (e.g. NaN) values
     sends_dropped: int = 0         # outgoing messages dropped on a full or failing link
+    unsigned_refused: int = 0      # signing on: unsigned messages on a channel other than the first
+    bad_signatures: int = 0        # signing on: signed with another key, or altered
+    replays_refused: int = 0       # signing on: a stream's timestamp that did not move on
 
 
 class _BadValue(ValueError):
@@ -276,16 +292,13 @@ class _Schedule:
 class _Client:
     link: _TcpLink | _UdpLink
     parser: mavlink.MAVLink
+    channel: int = 0                                     # its endpoint's place in the list: 0 is SERIAL0
     schedule: _Schedule = field(default_factory=_Schedule)
     one_shots: list[int] = field(default_factory=list)   # REQUEST_MESSAGE ids to send on the next update
     seq: int = 0
     last_range_t: float | None = None                    # sample time of the last DISTANCE_SENSOR sent
 
 
-def _new_parser() -> mavlink.MAVLink:
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True      # bad bytes come back as BAD_DATA instead of raising
-    return parser
 
 
 @dataclass(frozen=True)
@@ -303,11 +316,19 @@ class MavlinkServer:
     """MAVLink endpoints over an `Autopilot`: `poll()` reads and handles input, `update()` sends what is due."""
 
     def __init__(self, autopilot: Autopilot, endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
-                 origin: GeoOrigin = GeoOrigin()):
+                 origin: GeoOrigin = GeoOrigin(), signing_key: bytes | None = None):
         self.autopilot = autopilot
         self.origin = origin
         self.counters = ServerCounters()
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.signing_key = signing_key
+        self._streams: dict[tuple[int, int, int], int] = {}     # shared by all channels, as ArduPilot's
+        self._verdict: str | None = None
+        if signing_key is not None:
+            self._sign_t0 = int((time.time() - SIGNING_EPOCH_UNIX_S) * UNITS_PER_S)
+            self._mav.signing.secret_key = signing_key
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.timestamp = self._sign_t0
         self._selector = selectors.DefaultSelector()
         self._sockets: list[tuple[Endpoint, socket.socket]] = []
         self._clients: list[_Client] = []
@@ -419,15 +440,49 @@ class MavlinkServer:
             sock.setblocking(False)
             # Telemetry is many small messages; send each at once.
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client = _Client(_TcpLink(sock, f"tcp {host}:{port}"), _new_parser())
+            client = _Client(_TcpLink(sock, f"tcp {host}:{port}"), self._new_parser(self._channel(listener)),
+                             self._channel(listener))
             self._add_client(client)
             self._selector.register(sock, selectors.EVENT_READ, functools.partial(self._read_tcp, client))
+
+    def _channel(self, sock: socket.socket) -> int:
+        return next(i for i, (_, s) in enumerate(self._sockets) if s is sock)
+
+    def _new_parser(self, channel: int) -> mavlink.MAVLink:
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True      # bad bytes come back as BAD_DATA instead of raising
+        if self.signing_key is not None:
+            parser.signing.secret_key = self.signing_key
+            parser.signing.stream_timestamps = self._streams
+            parser.check_signature = functools.partial(self._check_signature, parser)
+            parser.signing.allow_unsigned_callback = functools.partial(self._allow_unverified, channel)
+        return parser
+
+    def _check_signature(self, parser: mavlink.MAVLink, msgbuf, source_system: int, source_component: int) -> bool:
+        # The signature first (pymavlink records the stream's timestamp before it checks), then the timestamp.
+        if not signature_matches(self.signing_key, msgbuf):
+            self._verdict = "bad_signatures"
+            return False
+        parser.signing.timestamp = self._mav.signing.timestamp      # a new stream may be a minute behind ours
+        if not mavlink.MAVLink.check_signature(parser, msgbuf, source_system, source_component):
+            self._verdict = "replays_refused"
+            return False
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, parser.signing.timestamp)
+        return True
+
+    def _allow_unverified(self, channel: int, parser, msg_id: int) -> bool:
+        kind, self._verdict = self._verdict or "unsigned_refused", None
+        if channel == 0:
+            return True                   # ArduPilot: SERIAL0 (USB) takes what is not verified, as unsigned
+        setattr(self.counters, kind, getattr(self.counters, kind) + 1)
+        return False
 
     def _udp_peer(self, sock: socket.socket, address: tuple[str, int]) -> _Client:
         key = (sock.fileno(), address)
         client = self._udp_peers.get(key)
         if client is None:
-            client = self._udp_peers[key] = _Client(_UdpLink(sock, address), _new_parser())
+            client = self._udp_peers[key] = _Client(_UdpLink(sock, address), self._new_parser(self._channel(sock)),
+                                                                    self._channel(sock))
             self._add_client(client)
         return client
 
@@ -479,7 +534,7 @@ class MavlinkServer:
         except Exception as exc:       # pymavlink should not raise with robust_parsing; if it does, resync
             log.debug("parser error on %s: %s", client.link.name, exc)
             self.counters.bad_frames += 1
-            client.parser = _new_parser()
+            client.parser = self._new_parser(client.channel)
             return
         for msg in messages:
             self._dispatch(client, msg)
@@ -487,6 +542,8 @@ class MavlinkServer:
     def _dispatch(self, client: _Client, msg: mavlink.MAVLink_message) -> None:
         c = self.counters
         if isinstance(msg, mavlink.MAVLink_bad_data):
+            if msg.reason == "Invalid signature":
+                return                    # counted by _allow_unverified
             if msg.reason == "Bad prefix":
                 c.garbage_bytes += len(msg.data)
             elif "CRC" in msg.reason:
@@ -655,6 +712,10 @@ class MavlinkServer:
     def _send(self, client: _Client, msg: mavlink.MAVLink_message) -> None:
         # One encoder, with each link's own sequence numbers, as ArduPilot numbers each channel.
         self._mav.seq = client.seq
+        if self.signing_key is not None:
+            signing = self._mav.signing
+            signing.link_id = client.channel
+            signing.timestamp = max(signing.timestamp, self._sign_t0 + int(self.autopilot.t * UNITS_PER_S))
         data = msg.pack(self._mav)
         client.seq = (client.seq + 1) % 256
         self._write(client, data)

@@ -62,7 +62,7 @@ class Runner(BackgroundLoop):
                  endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
                  frame_port: int | None = DEFAULT_FRAME_PORT, physics_dt: float = DEFAULT_PHYSICS_DT_S,
                  frame_host: str = "127.0.0.1", origin: GeoOrigin = GeoOrigin(),
-                 observer: Callable[[World, Autopilot], None] | None = None):
+                 observer: Callable[[World, Autopilot], None] | None = None, signing_key: bytes | None = None):
         if not speedup >= 0.0:
             raise ValueError(f"speedup must be >= 0 (0 = as fast as possible), got {speedup}")
         if not physics_dt > 0.0:
@@ -72,7 +72,7 @@ class Runner(BackgroundLoop):
         self.observer = observer
         self.world = World(scenario.world)
         self.autopilot = Autopilot(self.world, scenario.autopilot)
-        self.server = MavlinkServer(self.autopilot, endpoints, origin)
+        self.server = MavlinkServer(self.autopilot, endpoints, origin, signing_key)
         try:
             self.camera = None if frame_port is None else FramePublisher(
                 CameraFeed(scenario.camera, scenario.world.platform, scenario.world.seed), frame_host, frame_port)
