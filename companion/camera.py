@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from companion import frame_protocol
+from companion.bad_input import BadInputLog
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +150,7 @@ def parse_camera_source(text: str = DEFAULT_SOURCE) -> CameraSpec:
         host, _, port = rest.rpartition(":")
         if not host or any(c.isspace() or c == ":" for c in host):
             raise bad("HOST must be a name or an IPv4 address")
-        if not port.isdigit() or not 1 <= int(port) <= 65535:
+        if not port.isdecimal() or not 1 <= int(port) <= 65535:
             raise bad("port must be 1..65535")
         return CameraSpec(SIM, host=host, port=int(port))
     if scheme == "gst" and colon:
@@ -166,7 +167,7 @@ def parse_camera_source(text: str = DEFAULT_SOURCE) -> CameraSpec:
         if len(rest) <= 2:
             raise bad("no host in the URL")
         return CameraSpec(URL, target=stripped)
-    if stripped.isdigit():
+    if stripped.isdecimal():
         return CameraSpec(DEVICE, target=int(stripped))
     if _V4L_DEVICE.fullmatch(stripped):
         return CameraSpec(DEVICE, target=stripped)
@@ -238,6 +239,7 @@ class CameraReader:
         self.received = self.dropped = self.skipped = self.bad_frames = 0
         self.errors = self.reconnects = self.unstamped = 0
         self.last_error: str | None = None
+        self._bad_input = BadInputLog(log, f"camera {self.spec}", self, {"bad_frames": "an unusable frame dropped"})
         self.finished = False                   # a file source played to its end
         self._latest: Frame | None = None
         self._latest_taken = False
@@ -332,9 +334,8 @@ class CameraReader:
         log.warning("camera %s: %s", self.spec, reason)
 
     def _bad_frame(self, reason: str) -> None:
-        self.bad_frames += 1
         self.last_error = reason
-        log.warning("camera %s: %s", self.spec, reason)
+        self._bad_input.note("bad_frames", reason)
 
     # -- the simulator's stream -------------------------------------------------------------------------------
     async def _connect_sim(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:

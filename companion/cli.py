@@ -54,7 +54,7 @@ def _error(args: argparse.Namespace, message: object) -> None:
 
 # -- argument types: a bad value is a one-line usage error naming it -----------------------------
 def _positive_int(text: str) -> int:
-    if not text.isdigit() or int(text) < 1:
+    if not text.isdecimal() or int(text) < 1:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
     return int(text)
 
@@ -70,13 +70,13 @@ def _positive_float(text: str) -> float:
 
 
 def _mavlink_id(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 255:
+    if not text.isdecimal() or not 1 <= int(text) <= 255:
         raise argparse.ArgumentTypeError(f"{text!r} is not a MAVLink id (1..255)")
     return int(text)
 
 
 def _mavlink_link_id(text: str) -> int:
-    if not text.isdigit() or not 0 <= int(text) <= 255:
+    if not text.isdecimal() or not 0 <= int(text) <= 255:
         raise argparse.ArgumentTypeError(f"{text!r} is not a signing link id (0..255)")
     return int(text)
 

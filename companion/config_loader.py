@@ -26,6 +26,11 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _key_text(key: object) -> str:
+    """A key as an error message shows it: as written, or quoted if it is not one printable line."""
+    return key if isinstance(key, str) and key.isprintable() else repr(key)
+
+
 def build(cls: type, data: object, where: str):
     """An instance of dataclass `cls` from a mapping; keys left out keep their defaults."""
     if data is None:
@@ -41,11 +46,11 @@ def build(cls: type, data: object, where: str):
             for suffix in ("_rad", "_radps"):
                 if key[:-4] + suffix in fields:
                     if not _is_number(value):
-                        raise ConfigError(f"{where}.{key}: {value!r} is not a number")
+                        raise ConfigError(f"{where}.{_key_text(key)}: {value!r} is not a number")
                     name, value = key[:-4] + suffix, math.radians(float(value))
         if name not in fields:
-            raise ConfigError(f"{where}.{key}: unknown key (allowed: {', '.join(sorted(fields))})")
-        kwargs[name] = _coerce(hints[name], value, f"{where}.{key}")
+            raise ConfigError(f"{where}.{_key_text(key)}: unknown key (allowed: {', '.join(sorted(fields))})")
+        kwargs[name] = _coerce(hints[name], value, f"{where}.{_key_text(key)}")
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:

@@ -40,6 +40,6 @@ def watchdog_interval_s() -> float | None:
     """
     usec = os.environ.get("WATCHDOG_USEC", "")
     pid = os.environ.get("WATCHDOG_PID")
-    if not usec.isdigit() or int(usec) == 0 or (pid is not None and pid != str(os.getpid())):
+    if not usec.isdecimal() or int(usec) == 0 or (pid is not None and pid != str(os.getpid())):
         return None
     return int(usec) / 1e6

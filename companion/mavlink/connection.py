@@ -52,12 +52,12 @@ def parse_connection(text: str = DEFAULT_CONNECTION) -> ConnectionSpec:
         host, _, port = rest.rpartition(":")
         if not host or any(c.isspace() or c == ":" for c in host):
             raise bad("HOST must be a name or an IPv4 address")
-        if not port.isdigit() or not 1 <= int(port) <= 65535:
+        if not port.isdecimal() or not 1 <= int(port) <= 65535:
             raise bad("port must be 1..65535")
         return ConnectionSpec(_NETWORK_KINDS[prefix.lower()], host=host, port=int(port))
     device, comma, baud = stripped.partition(",")
     if not _SERIAL_DEVICE.fullmatch(device):
         raise bad("unknown form")
-    if comma and (not baud.isdigit() or int(baud) == 0):
+    if comma and (not baud.isdecimal() or int(baud) == 0):
         raise bad("baud must be a positive integer")
     return ConnectionSpec("serial", device=device, baud=int(baud) if comma else DEFAULT_SERIAL_BAUD)

@@ -534,8 +534,9 @@ class MavlinkLink:
                 self.bad_input.note("bad_frames", msg.reason)
             return
         if isinstance(msg, mavlink.MAVLink_unknown):
-            self.bad_input.note("unknown_messages", f"message id {msg.get_msgId()} from "
-                                                    f"{msg.get_srcSystem()}/{msg.get_srcComponent()}")
+            frame = bytes(msg.data)                       # the whole frame: v2 header, then the payload
+            self.bad_input.note("unknown_messages", msg.get_type().replace("UNKNOWN_", "message id ")
+                                + (f" from {frame[5]}/{frame[6]}" if len(frame) > 6 else ""))
             return
         c.messages_received += 1
         kind = msg.get_type()

@@ -130,7 +130,7 @@ class Endpoint:
     def parse(cls, text: str) -> Endpoint:
         kind, _, rest = text.partition(":")
         host, _, port = rest.rpartition(":")
-        if kind not in cls.KINDS or not host or not port.isdigit() or int(port) > 65535:
+        if kind not in cls.KINDS or not host or not port.isdecimal() or int(port) > 65535:
             raise ValueError(f"bad MAVLink endpoint {text!r}: expected tcpin|udpin|udpout:HOST:PORT")
         return cls(kind, host, int(port))
 
