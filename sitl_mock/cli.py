@@ -14,7 +14,7 @@ import sys
 from companion.mavlink.signing import SigningError, load_key
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
-from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.lab.scenarios import ScenarioError, load_faults, load_scenario
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -72,11 +72,17 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vx", type=float, metavar="M/S", help="override the UGV's forward speed")
     parser.add_argument("--wz", type=float, metavar="RAD/S", help="override the UGV's yaw rate")
     parser.add_argument("--seed", type=int, help="override the scenario's random seed")
+    parser.add_argument("--faults", metavar="YAML",
+                        help="faults to inject (link: loss, bursts, delay, outages, garbage; camera: dropped, "
+                             "frozen, black, over-exposed frames, disconnects), replacing the scenario's "
+                             "`faults:` (sitl_mock/sim/faults.py)")
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario named by --scenario with the command-line overrides applied; raises ScenarioError."""
     scenario = load_scenario(args.scenario)
+    if args.faults is not None:
+        scenario = dataclasses.replace(scenario, faults=load_faults(args.faults))
     ugv_changes = {key: value for key, value in (
         ("trajectory", args.ugv_trajectory), ("v_mps", args.vx), ("w_radps", args.wz)) if value is not None}
     world_changes = {"seed": args.seed} if args.seed is not None else {}

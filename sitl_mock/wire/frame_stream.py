@@ -118,9 +118,13 @@ class FrameServer:
                 continue
             self._start_frame(client, message)
 
-    def close(self) -> None:
+    def drop_clients(self) -> None:
+        """Close every consumer's connection (an injected disconnect); the listener stays, they may reconnect."""
         for client in list(self._clients.values()):
             self._drop_client(client)
+
+    def close(self) -> None:
+        self.drop_clients()
         self._selector.unregister(self._listener)
         self._listener.close()
         self._selector.close()

@@ -56,7 +56,9 @@ from sitl_mock.sim.autopilot import (
     IGNORE_YAW,
     IGNORE_YAW_RATE,
 )
+from sitl_mock.sim.faults import LinkFaultModel
 from sitl_mock.sim.vehicle import GRAVITY_MPS2
+from sitl_mock.wire.faulty_link import FaultyLink
 
 log = logging.getLogger(__name__)
 
@@ -316,8 +318,10 @@ class MavlinkServer:
     """MAVLink endpoints over an `Autopilot`: `poll()` reads and handles input, `update()` sends what is due."""
 
     def __init__(self, autopilot: Autopilot, endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
-                 origin: GeoOrigin = GeoOrigin(), signing_key: bytes | None = None):
+                 origin: GeoOrigin = GeoOrigin(), signing_key: bytes | None = None,
+                 link_faults: LinkFaultModel | None = None):
         self.autopilot = autopilot
+        self.link_faults = link_faults            # injected faults on every client's link (scenario `faults.link`)
         self.origin = origin
         self.counters = ServerCounters()
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
@@ -487,6 +491,8 @@ class MavlinkServer:
         return client
 
     def _add_client(self, client: _Client) -> None:
+        if self.link_faults is not None:
+            client.link = FaultyLink(client.link, self.link_faults, lambda: self.autopilot.t)
         self._clients.append(client)
         self.counters.clients_accepted += 1
         log.info("MAVLink client %s connected", client.link.name)
@@ -554,6 +560,8 @@ class MavlinkServer:
         if isinstance(msg, mavlink.MAVLink_unknown):
             c.unknown_messages += 1
             return
+        if self.link_faults is not None and self.link_faults.lose(self.autopilot.t):
+            return                        # lost on the way in (counted by the fault model)
         c.messages_received += 1
         if not self._for_us(msg):
             c.not_for_us += 1

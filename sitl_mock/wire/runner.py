@@ -17,6 +17,7 @@ from companion import frame_protocol
 from sitl_mock.wire.background import BackgroundLoop
 from sitl_mock.sim.autopilot import Autopilot
 from sitl_mock.sim.camera_feed import CameraFeed
+from sitl_mock.sim.faults import CameraFaultModel, LinkFaultModel
 from sitl_mock.wire.frame_stream import FrameServer
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
 from sitl_mock.sim.scenario import Scenario
@@ -33,13 +34,18 @@ _TIME_EPS_S = 1e-9
 class FramePublisher:
     """The camera feed's released frames, served on the TCP frame stream."""
 
-    def __init__(self, feed: CameraFeed, host: str, port: int):
+    def __init__(self, feed: CameraFeed, host: str, port: int, faults: CameraFaultModel | None = None):
         self.feed = feed
         self.server = FrameServer(host, port)
+        self.faults = faults
 
     def step(self, world: World) -> None:
         for f in self.feed.step(world):
-            self.server.publish(f.seq, f.t_capture_s, f.frame)
+            image = f.frame if self.faults is None else self.faults.frame(f.t_capture_s, f.frame)
+            if image is not None:
+                self.server.publish(f.seq, f.t_capture_s, image)
+        if self.faults is not None and self.faults.disconnect_due(world.t):
+            self.server.drop_clients()
         self.server.poll()
 
     def close(self) -> None:
@@ -72,10 +78,13 @@ class Runner(BackgroundLoop):
         self.observer = observer
         self.world = World(scenario.world)
         self.autopilot = Autopilot(self.world, scenario.autopilot)
-        self.server = MavlinkServer(self.autopilot, endpoints, origin, signing_key)
+        faults, seed = scenario.faults, scenario.world.seed
+        self.server = MavlinkServer(self.autopilot, endpoints, origin, signing_key,
+                                    LinkFaultModel(faults.link, seed) if faults.link.active else None)
         try:
             self.camera = None if frame_port is None else FramePublisher(
-                CameraFeed(scenario.camera, scenario.world.platform, scenario.world.seed), frame_host, frame_port)
+                CameraFeed(scenario.camera, scenario.world.platform, seed), frame_host, frame_port,
+                CameraFaultModel(faults.camera, seed) if faults.camera.active else None)
         except OSError:
             self.server.close()
             raise
