@@ -120,16 +120,16 @@ def test_the_companion_tracks_through_a_lossy_delayed_link_with_garbage_and_drop
 
 
 def test_a_link_outage_in_flight_stops_commanding_then_the_link_returns_and_it_tracks_again():
-    # The radio out of range for 5 s at t = 45 s; the flight is tracking by then (it is at about t = 10 s).
-    rig = Rig(dataclasses.replace(Scenario(), faults=Faults(link=LinkFaults(outages=(45.0, 5.0)))))
+    # The radio out of range for 5 s at t = 30 s; the flight is tracking by then (it is at about t = 10 s).
+    rig = Rig(dataclasses.replace(Scenario(), faults=Faults(link=LinkFaults(outages=(30.0, 5.0)))))
     try:
         take_off(rig)
-        assert rig.world.t < 44.0, "not tracking before the outage: the test's schedule needs a later one"
-        rig.wait_for(lambda: rig.world.t >= 45.0, 45.0, "the outage")
+        assert rig.world.t < 29.0, "not tracking before the outage: the test's schedule needs a later one"
+        rig.wait_for(lambda: rig.world.t >= 30.0, 30.0, "the outage")
         rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 5.0, "link declared lost")
-        assert 45.0 <= rig.world.t < 50.0 and not rig.service.supervisor.in_control
+        assert 30.0 <= rig.world.t < 35.0 and not rig.service.supervisor.in_control
         rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 15.0, "reconnected")
-        assert rig.world.t >= 50.0                                          # not before the link came back
+        assert rig.world.t >= 35.0                                          # not before the link came back
         rig.wait_state("TRACKING", 20.0)
         assert rig.world.contact is None and rig.runner.server.link_faults.lost > 0
         rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")

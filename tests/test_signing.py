@@ -84,8 +84,8 @@ def test_signing_in_the_config_names_files_never_the_key():
 def test_the_state_survives_a_round_trip_and_a_damaged_one_is_an_error_not_a_fresh_start(tmp_path):
     path = tmp_path / "state.json"
     assert SigningState.read(path) is None                               # the first start
-    SigningState(123_456, {(2, 255, 190): 99}).write(path)
-    assert SigningState.read(path) == SigningState(123_456, {(2, 255, 190): 99})
+    SigningState(123_456, {(2, 255, 190): 99}, clean=True).write(path)
+    assert SigningState.read(path) == SigningState(123_456, {(2, 255, 190): 99}, clean=True)
     path.write_text('{"timestamp": 5')
     with pytest.raises(SigningError, match="not valid JSON"):
         SigningState.read(path)
@@ -96,8 +96,10 @@ def test_the_state_survives_a_round_trip_and_a_damaged_one_is_an_error_not_a_fre
 
 def test_the_timestamp_restarts_past_all_it_can_have_sent_since_the_last_write():
     # It advances 100 000 units a second: a write every 10 s leaves at most 10 s (+ slack) unsaved.
-    assert start_timestamp(1_000, 10.0) >= 1_000 + 10 * 100_000
-    assert start_timestamp(MAX_TIMESTAMP, 10.0) == MAX_TIMESTAMP
+    assert start_timestamp(SigningState(1_000), 10.0) >= 1_000 + 10 * 100_000
+    assert start_timestamp(SigningState(MAX_TIMESTAMP), 10.0) == MAX_TIMESTAMP
+    # Written as the link closed: nothing went out after it, so no margin (retries do not drift ahead).
+    assert start_timestamp(SigningState(1_000, clean=True), 10.0) == 1_001
     assert unix_to_timestamp(1_420_070_400 + 1.5) == 150_000              # since 2015-01-01, in 10 µs
     assert unix_to_timestamp(0.0) == 0                                    # a Pi's 1970 clock: not below zero
 

@@ -314,7 +314,7 @@ class MavlinkLink:
             self._shut(f"link {self.spec} is closed")
         if self._conn is not None:
             if self.signing is not None:
-                self._persist_signing()
+                self._persist_signing(clean=True)
             self._conn.close()
             self._conn = None
 
@@ -368,7 +368,7 @@ class MavlinkLink:
     # -- signing --------------------------------------------------------------------------------
     def _setup_signing(self) -> None:
         s, state = self.signing, self._signing_state
-        start = start_timestamp(state.timestamp, s.persist_period_s) if state is not None else 0
+        start = start_timestamp(state, s.persist_period_s) if state is not None else 0
         self._signing_start = (time.monotonic(), start)
         self._conn.setup_signing(s.key, sign_outgoing=True, allow_unsigned_callback=self._refuse_unverified,
                                  initial_timestamp=start, link_id=s.link_id)
@@ -405,12 +405,12 @@ class MavlinkLink:
         signing = self._conn.mav.signing
         signing.timestamp = max(signing.timestamp, start + int((time.monotonic() - mono0) * UNITS_PER_S))
 
-    def _persist_signing(self) -> None:
+    def _persist_signing(self, clean: bool = False) -> None:
         if self.signing.state_file is None or self._conn is None:
             return
         self._advance_signing_clock()
         signing = self._conn.mav.signing
-        state = SigningState(signing.timestamp, dict(signing.stream_timestamps))
+        state = SigningState(signing.timestamp, dict(signing.stream_timestamps), clean)
         try:
             state.write(self.signing.state_file)
         except LinkError as exc:

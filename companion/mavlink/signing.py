@@ -9,7 +9,7 @@ No pymavlink here (link.py applies this to pymavlink's signing); what is here is
 - The signing timestamp counts 10 µs units since 2015-01-01 00:00 UTC (MAVLink's signing spec). It never
   comes from this computer's wall clock, which may be wrong: a Raspberry Pi without a real-time clock
   boots with an old time, and every packet it signed with it would be refused as a replay. It starts from
-  the persisted value plus a margin (`start_timestamp`), advances with the monotonic clock, and is raised
+  the persisted value plus a margin (`start_timestamp`; none after a clean stop), advances with the monotonic clock, and is raised
   to whatever the autopilot's timeline says: the timestamps of its signed packets (pymavlink takes the
   larger of its own and every good one it receives) and SYSTEM_TIME's GPS time.
 - The state (our timestamp, and the last timestamp of every signed stream we accepted) is written
@@ -124,10 +124,13 @@ def unix_to_timestamp(unix_s: float) -> int:
     return min(max(int((unix_s - SIGNING_EPOCH_UNIX_S) * UNITS_PER_S), 0), MAX_TIMESTAMP)
 
 
-def start_timestamp(persisted: int, persist_period_s: float) -> int:
+def start_timestamp(state: SigningState, persist_period_s: float) -> int:
     """Where our timestamp starts: past anything we can have sent since the last write (it advances by
-    UNITS_PER_S a second), so the autopilot, which remembers our stream, does not refuse us as a replay."""
-    return min(persisted + int((persist_period_s + MARGIN_S) * UNITS_PER_S), MAX_TIMESTAMP)
+    UNITS_PER_S a second), so the autopilot, which remembers our stream, does not refuse us as a replay.
+    After a clean stop the state holds the last timestamp itself; after a crash we may have sent up to a
+    period's worth more."""
+    margin = 1 if state.clean else int((persist_period_s + MARGIN_S) * UNITS_PER_S)
+    return min(state.timestamp + margin, MAX_TIMESTAMP)
 
 
 StreamKey = tuple[int, int, int]              # (link id, system, component), as pymavlink keys its streams
@@ -137,6 +140,7 @@ StreamKey = tuple[int, int, int]              # (link id, system, component), as
 class SigningState:
     timestamp: int = 0                        # our own, as last written
     streams: dict[StreamKey, int] = field(default_factory=dict)   # the last accepted timestamp of each stream
+    clean: bool = False                       # written as the link closed: nothing was sent after it
 
     @classmethod
     def read(cls, path: Path) -> SigningState | None:
@@ -154,15 +158,19 @@ class SigningState:
         try:
             timestamp = _timestamp(data["timestamp"])
             streams = {(int(a), int(b), int(c)): _timestamp(t) for a, b, c, t in data["streams"]}
+            clean = data.get("clean", False)
+            if not isinstance(clean, bool):
+                raise ValueError(clean)
         except (KeyError, TypeError, ValueError):
             raise SigningError(f"signing state {path}: expected {{'timestamp': N, 'streams': "
                                f"[[link_id, system, component, N], ...]}}") from None
-        return cls(timestamp, streams)
+        return cls(timestamp, streams, clean)
 
     def write(self, path: Path) -> None:
         """Atomically: a crash while writing leaves the previous state, never half of one."""
         tmp = path.with_name(path.name + ".tmp")
-        data = {"timestamp": self.timestamp, "streams": [[*key, t] for key, t in sorted(self.streams.items())]}
+        data = {"timestamp": self.timestamp, "clean": self.clean,
+                "streams": [[*key, t] for key, t in sorted(self.streams.items())]}
         try:
             with open(tmp, "w") as f:
                 json.dump(data, f)
