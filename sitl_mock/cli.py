@@ -11,9 +11,10 @@ import dataclasses
 import logging
 import sys
 
+from companion.mavlink.signing import SigningError, load_key
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
-from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.lab.scenarios import ScenarioError, load_faults, load_scenario
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -46,7 +47,7 @@ def _non_negative(text: str) -> float:
 
 
 def _port(text: str) -> int:
-    value = int(text) if text.isdigit() else -1
+    value = int(text) if text.isdecimal() else -1
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"not a TCP port: {text}")
     return value
@@ -71,11 +72,17 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vx", type=float, metavar="M/S", help="override the UGV's forward speed")
     parser.add_argument("--wz", type=float, metavar="RAD/S", help="override the UGV's yaw rate")
     parser.add_argument("--seed", type=int, help="override the scenario's random seed")
+    parser.add_argument("--faults", metavar="YAML",
+                        help="faults to inject (link: loss, bursts, delay, outages, garbage; camera: dropped, "
+                             "frozen, black, over-exposed frames, disconnects), replacing the scenario's "
+                             "`faults:` (sitl_mock/sim/faults.py)")
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario named by --scenario with the command-line overrides applied; raises ScenarioError."""
     scenario = load_scenario(args.scenario)
+    if args.faults is not None:
+        scenario = dataclasses.replace(scenario, faults=load_faults(args.faults))
     ugv_changes = {key: value for key, value in (
         ("trajectory", args.ugv_trajectory), ("v_mps", args.vx), ("w_radps", args.wz)) if value is not None}
     world_changes = {"seed": args.seed} if args.seed is not None else {}
@@ -96,9 +103,10 @@ def frame_port_from_args(args: argparse.Namespace) -> int | None:
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         scenario = scenario_from_args(args)
+        key = load_key(args.signing_key) if args.signing_key else None
         runner = Runner(scenario, speedup=args.speedup, endpoints=args.mavlink or DEFAULT_ENDPOINTS,
-                        frame_port=frame_port_from_args(args))
-    except ScenarioError as exc:
+                        frame_port=frame_port_from_args(args), signing_key=key)
+    except (ScenarioError, SigningError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
@@ -118,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     run = commands.add_parser("run", help="serve the simulated vehicle over MAVLink (the default)")
     add_run_arguments(run)
+    run.add_argument("--signing-key", metavar="FILE",
+                     help="sign and check MAVLink 2 with this key file (32 bytes, or 64 hex digits; mode 600); "
+                          "the first endpoint (SERIAL0) still takes unsigned messages, as ArduPilot's does")
     run.set_defaults(func=cmd_run)
     demo = commands.add_parser("demo", help="the mock and `companion run` as two processes over MAVLink: "
                                             "takeoff-track-land cycles on the circle, judged by ground truth")
@@ -150,7 +161,7 @@ def _positive_float(text: str) -> float:
 
 
 def _positive_int(text: str) -> int:
-    value = int(text) if text.isdigit() else 0
+    value = int(text) if text.isdecimal() else 0
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
     return value
