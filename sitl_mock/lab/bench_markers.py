@@ -17,7 +17,7 @@ so that it passes through the view while the drone tracks the deck. Per tarp
 size and red, for `default` (colour, the plain deck) and `markers` (fused, the
 marker deck): how often the tracked estimate is captured by the tarp (0.5 s or
 more within 0.6 m of the tarp's centre and 1 m or more from the deck's), and
-touchdowns off the deck. Tarps: 0.5, 1.0 and 2.0 m squares and a 1 x 2 m
+touchdowns off the deck, landings (in 45 s) and re-localizations. Tarps: 0.5, 1.0 and 2.0 m squares and a 1 x 2 m
 strip in the deck's red, and 1 m squares in a darker and an orange red, each
 turned 0.3 rad; two seeds each.
 """
@@ -143,7 +143,7 @@ def bench_tarps(seeds: tuple[int, ...] = (1, 2)) -> list[dict]:
     for tarp_name, size, aspect, bgr in TARPS:
         tarp = GroundDistractor(*TARP_AT_NE, size_m=size, yaw_rad=0.3, color_bgr=bgr, aspect=aspect)
         for name, (config, markers) in configs.items():
-            captures = off_deck = landed = 0
+            captures = off_deck = landed = relocalizations = 0
             for seed in seeds:
                 scenario = Scenario(world=WorldConfig(ugv=UgvConfig(trajectory="linear", v_mps=0.5),
                                                       platform=PlatformConfig(markers=markers)),
@@ -152,16 +152,18 @@ def bench_tarps(seeds: tuple[int, ...] = (1, 2)) -> list[dict]:
                 captures += _captured(result.trace, TARP_AT_NE)
                 off_deck += result.ground_touchdowns
                 landed += sum(a.success for a in result.attempts)
+                relocalizations += result.relocalizations
             rows.append({"tarp": tarp_name, "config": name, "flights": len(seeds),
-                         "captured": captures, "off_deck": off_deck, "landed": landed})
+                         "captured": captures, "off_deck": off_deck, "landed": landed,
+                         "relocalizations": relocalizations})
     return rows
 
 
 def format_tarps(rows: list[dict]) -> str:
-    out = [f"{'tarp':>26s} {'config':>8s} {'captured':>9s} {'off deck':>9s} {'landed':>7s}"]
+    out = [f"{'tarp':>26s} {'config':>8s} {'captured':>9s} {'off deck':>9s} {'landed':>7s} {'re-loc':>6s}"]
     for r in rows:
         out.append(f"{r['tarp']:>26s} {r['config']:>8s} {r['captured']:5d}/{r['flights']:<3d} "
-                   f"{r['off_deck']:9d} {r['landed']:4d}/{r['flights']}")
+                   f"{r['off_deck']:9d} {r['landed']:4d}/{r['flights']:<2d} {r['relocalizations']:6d}")
     return "\n".join(out)
 
 
