@@ -40,7 +40,7 @@ from companion.camera import CameraError, CameraReader, Frame
 from companion.config import CompanionConfig
 from companion.core.cycle_mission import CycleMission
 from companion.core.mission import Signal, State
-from companion.core.requests import AutopilotRequest
+from companion.core.requests import AutopilotRequest, Disarm
 from companion.core.supervisor import Decision, Health, OperatorCommand, Severity, StepInputs, Supervisor
 from companion.flight_log import BackgroundRecorder, FlightLog, Recorder, RecordingError
 from companion.mavlink.connection import LinkError, parse_connection
@@ -173,11 +173,14 @@ class Service:
         deadline = loop.time() + s.connect_timeout_s
         while not self._stop.is_set():
             link = MavlinkLink(self.connect, source_component=s.component_id, ack_timeout_s=s.ack_timeout_s,
-                               command_attempts=s.command_attempts)
+                               command_attempts=s.command_attempts, autopilot=s.autopilot)
             try:
                 await link.connect(timeout_s=max(1.0, min(5.0, deadline - loop.time())))
                 await link.request_streams()
-                log.info("connected to the autopilot on %s (system %d)", link.spec, link.target[0])
+                log.info("connected to the autopilot on %s (system %d, %s profile)", link.spec, link.target[0],
+                         link.profile.name)
+                self.supervisor.use_profile(link.profile)
+                await self._check_parameters(link)
                 return link
             except LinkError as exc:
                 link.close()
@@ -187,6 +190,21 @@ class Service:
                 log.warning("%s; retrying", exc)
                 await self._sleep(RECONNECT_DELAY_S)
         return None
+
+    async def _check_parameters(self, link: MavlinkLink) -> None:
+        """Read the parameters the profile names (PX4's failsafes) and warn, loudly, about settings that end
+        in RTL when the companion stops: a handover to a hold cannot happen after a crash or a kill -9."""
+        values = {}
+        for name in link.profile.preflight_params:
+            try:
+                values[name] = await link.read_param(name)
+            except LinkError as exc:
+                log.warning("parameter %s not read: %s", name, exc)
+        if values:
+            log.info("autopilot parameters: %s", ", ".join(f"{k} {v:g}" for k, v in values.items()))
+        for problem in link.profile.parameter_problems(values):
+            log.warning("autopilot setting: %s", problem)
+            self._say("WARNING", problem)
 
     async def _start_camera(self) -> None:
         """Open the camera, retrying until it opens: a takeoff is refused until frames come."""
@@ -390,8 +408,14 @@ class Service:
         except LinkError as exc:
             log.warning("%s: %s", request, exc)
             return
-        log.log(logging.INFO if result.accepted else logging.WARNING, "%s (%s): %s", result.command, request,
-                result.result)
+        if not result.accepted and isinstance(request, Disarm) and not self._armed(link):
+            # PX4 disarms itself after landing (COM_DISARM_LAND): a refused disarm of a disarmed vehicle is fine.
+            log.info("%s (%s): %s, and the vehicle is already disarmed", result.command, request, result.result)
+            return
+        event = " (an EVENT came alongside: the autopilot's reason, which pymavlink cannot decode)" \
+            if not result.accepted and link.event_since(2.0) else ""
+        log.log(logging.INFO if result.accepted else logging.WARNING, "%s (%s): %s%s", result.command, request,
+                result.result, event)
 
     def _end_flight(self) -> None:
         if self._flight_open:

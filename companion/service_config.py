@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from companion.camera import CameraSourceConfig
+from companion.core.autopilot_profile import AUTOPILOT_CHOICES, PROFILES
 from companion.core.config import require_positive
 from companion.core.supervisor import SafetySettings
 from companion.mavlink.connection import DEFAULT_COMPONENT, DEFAULT_CONNECTION
@@ -16,7 +17,10 @@ from companion.mavlink.connection import DEFAULT_COMPONENT, DEFAULT_CONNECTION
 
 @dataclass(frozen=True)
 class LinkSettings:
-    connect: str = DEFAULT_CONNECTION         # pymavlink/MAVProxy form; `--connect` overrides it
+    # pymavlink/MAVProxy form; `--connect` overrides it. Empty: the autopilot's default, PX4's onboard link
+    # (udpin:0.0.0.0:14540) with `autopilot: px4`, else the simulator's and ArduPilot SITL's first port.
+    connect: str = ""
+    autopilot: str = "auto"                   # auto (the HEARTBEAT's autopilot field), ardupilot or px4
     component_id: int = DEFAULT_COMPONENT
     setpoint_rate_hz: float = 20.0            # velocity setpoints resent at this rate while in control
     setpoint_hold_s: float = 0.5              # a setpoint older than this is replaced by a stop
@@ -26,6 +30,11 @@ class LinkSettings:
     command_attempts: int = 3
 
     def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOT_CHOICES:
+            raise ValueError(f"autopilot: {self.autopilot!r} is not one of {', '.join(AUTOPILOT_CHOICES)}")
+        if not self.connect:
+            default = PROFILES[self.autopilot].default_connection if self.autopilot in PROFILES else DEFAULT_CONNECTION
+            object.__setattr__(self, "connect", default)
         if not 1 <= self.component_id <= 255:
             raise ValueError(f"component_id: must be 1..255, got {self.component_id}")
         if not self.setpoint_rate_hz >= 10.0:

@@ -6,11 +6,13 @@ it is, how high the UAV is) and the autopilot's telemetry, and decides which
 vertical law applies, whether the horizontal controller runs, and what to ask
 of the autopilot. It holds no clock: every call carries its time.
 
-On ArduCopter a landed vehicle only leaves the ground through NAV_TAKEOFF
-(velocity setpoints do not lift it), so TAKING_OFF first asks for GUIDED,
-arming and a takeoff, then, once airborne, climbs with velocity setpoints so
-that the horizontal controller follows the platform while climbing, as the
-paper's TAKING_OFF does.
+How the vehicle is taken off is the autopilot profile's
+(`companion.core.autopilot_profile`): on ArduCopter a landed vehicle only
+leaves the ground through NAV_TAKEOFF (velocity setpoints do not lift it), so
+TAKING_OFF first asks for GUIDED, arming and a takeoff; on PX4 it streams a
+stop until the vehicle is in OFFBOARD and armed, then climbs on setpoints.
+Once airborne it climbs with velocity setpoints so that the horizontal
+controller follows the platform while climbing, as the paper's TAKING_OFF does.
 
 Final descent (config `final_descent`; the paper has none): below the
 height at which the whole deck still fits in the view (computed by the
@@ -45,8 +47,9 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
+from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.control import ControlConfig, hold_height_vz, landing_vz
-from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
+from companion.core.requests import AutopilotRequest, Disarm
 
 # MAV_LANDED_STATE values, as the autopilot reports them.
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
@@ -178,13 +181,16 @@ class _Memory:
     final_deadline: float | None = None    # in the final descent: contact expected by then
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
     contact: bool = False                  # LANDING: on the deck, waiting for the autopilot's ON_GROUND
+    on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
 
 
 class Mission:
-    def __init__(self, config: MissionConfig, control: ControlConfig, state: State = State.LANDED):
+    def __init__(self, config: MissionConfig, control: ControlConfig, state: State = State.LANDED,
+                 profile: AutopilotProfile = ARDUPILOT):
         self.config = config
         self.control = control
         self.state = state
+        self.profile = profile
         self.m = _Memory()
 
     def _go(self, state: State, events: list[Event], why: str) -> None:
@@ -215,24 +221,33 @@ class Mission:
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
 
         if self.state == State.LANDED:
-            if x.armed and x.landed_state == LANDED_ON_GROUND and Signal.TAKEOFF not in x.signals:
+            on_ground = x.landed_state == LANDED_ON_GROUND
+            m.on_ground_since = (m.on_ground_since if m.on_ground_since is not None else x.t) if on_ground else None
+            if x.armed and on_ground and Signal.TAKEOFF not in x.signals \
+                    and self.profile.may_disarm(x.t - m.on_ground_since):
                 requests.append(self._request(x.t, Disarm()))
             if Signal.TAKEOFF in x.signals:
                 m.last_request.clear()
                 m.ready_to_land = False
                 self._go(State.TAKING_OFF, events, "takeoff signal")
+            elif self.profile.keep_streaming(x.mode, x.armed):
+                # Armed in the companion's mode on the deck (PX4 waiting to disarm itself): the stream goes on,
+                # riding the deck and pressing down, or PX4 would fly its setpoint-loss failsafe.
+                return self._out(self.config.touchdown_press_mps, False, requests, events, ride=True)
+            elif not x.armed and (hand_over := self.profile.let_go(x.mode, x.armed)) is not None:
+                requests.append(self._request(x.t, hand_over))     # disarmed in OFFBOARD: back to AUTO.LOITER
 
         if self.state == State.TAKING_OFF:
             airborne = (x.landed_state in (LANDED_IN_AIR, LANDED_TAKEOFF) and x.alt_above_home_m is not None
                         and x.alt_above_home_m > c.airborne_height_m)
             if not airborne:
-                if x.mode != MODE_GUIDED:
-                    requests.append(self._request(x.t, SetMode(MODE_GUIDED)))
-                elif not x.armed:
-                    requests.append(self._request(x.t, Arm()))
-                elif x.landed_state == LANDED_ON_GROUND:
-                    requests.append(self._request(x.t, Takeoff(c.takeoff_altitude_m)))
-                return self._out(None, False, requests, events)
+                request = self.profile.take_off(x.mode, x.armed, x.landed_state, c.takeoff_altitude_m)
+                requests.append(self._request(x.t, request) if request is not None else None)
+                if not self.profile.climbs_with_setpoints:
+                    return self._out(None, False, requests, events)
+                # Climbing from the deck on setpoints: a stop streams until the vehicle is ours and armed.
+                ours = x.armed and self.profile.in_control(x.mode)
+                return self._out(-self.control.climb_mps if ours else 0.0, False, requests, events)
             if at_height or (x.height_m is not None and x.height_m > self.control.tracking_height_m):
                 if m.last_seen_t is None:
                     self._go(State.RELOCALIZING, events, "at nominal height without seeing the platform")
@@ -281,7 +296,8 @@ class Mission:
                 m.contact = True
                 events.append(Contact())
             if m.contact:
-                if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND:
+                if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND \
+                        and not self._land_detector_blind(x):
                     return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
                 self._go(State.LANDED, events, "touchdown")
                 m.last_request.clear()
@@ -329,6 +345,12 @@ class Mission:
             if dv > c.touchdown_velocity_tol_mps:
                 return False
         return True
+
+    def _land_detector_blind(self, x: MissionInputs) -> bool:
+        """The deck moves faster than the autopilot's land detector allows (PX4's LNDMC_XY_VEL_MAX): it will
+        never say landed, so the touchdown is the contact alone."""
+        v = x.v_platform_world
+        return v is not None and math.hypot(v[0], v[1]) >= self.profile.land_detector_max_xy_mps
 
     def _final_descent(self, x: MissionInputs, events: list[Event]) -> bool:
         """In LANDING: whether the final-descent rule applies now (entering it at the entry height); aborts it

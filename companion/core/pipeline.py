@@ -20,6 +20,7 @@ from companion.core.height import HeightEstimate, height_above_deck
 from companion.core.measurement import Measurement, horizontal_error, measure
 from companion.core.mission import LANDED_ON_GROUND, Event, Mission, MissionInputs, Signal, State
 from companion.core.prediction import PlatformEstimate, PlatformPredictor
+from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.config import CoreConfig
 from companion.core.requests import AutopilotRequest
 
@@ -38,7 +39,7 @@ class Telemetry:
     range_min_m: float = 0.0                              # DISTANCE_SENSOR min_distance: range_m at it means "or closer"
     alt_above_home_m: float | None = None                 # home.z - local.z (home is on the deck)
     armed: bool = False
-    mode: str = ""                                        # ArduCopter mode name (custom_mode, named)
+    mode: str = ""                                        # the autopilot's mode name (its profile names custom_mode)
     landed_state: int = 0                                 # MAV_LANDED_STATE
 
 
@@ -85,13 +86,14 @@ def initial_state(telemetry: Telemetry) -> State:
 
 
 class Pipeline:
-    def __init__(self, config: CoreConfig | None = None, state: State = State.LANDED):
+    def __init__(self, config: CoreConfig | None = None, state: State = State.LANDED,
+                 profile: AutopilotProfile = ARDUPILOT):
         self.config = config = config or CoreConfig()
         self.detector = PlatformDetector(config.detection)
         self.geometry = Geometry(config.camera)
         self.predictor = PlatformPredictor(config.prediction)
         self.controller = HeightAdaptivePI(config.control)
-        self.mission = Mission(config.mission, config.control, state)
+        self.mission = Mission(config.mission, config.control, state, profile)
         self._t_prev: float | None = None
         self._last_measurement: Measurement | None = None
         # The final descent's entry height: where the whole deck stops fitting in the view (section 3.3.1),

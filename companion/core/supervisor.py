@@ -12,17 +12,19 @@ autopilot, so a campaign flies the very rules that fly the drone.
 
 Who is in control: the companion commands the vehicle only between an
 accepted takeoff and the touchdown, and only while the autopilot is in
-GUIDED. Any other mode is the pilot's (or a failsafe's): setpoints stop at
+its profile's control mode (GUIDED on ArduPilot, OFFBOARD on PX4, which it
+enters only once the setpoint stream has run: `AutopilotProfile`). Any other mode is the pilot's (or a failsafe's): setpoints stop at
 once and the supervisor waits, suspended, for a new takeoff signal, which
 resumes the mission from the air (re-localizing first). A release, for any
 reason, lasts until that signal: a GUIDED heartbeat that arrives after it is
-stale news, not an invitation.
+stale news, not an invitation. On PX4 a release in OFFBOARD keeps a stop
+streaming until the heartbeat shows the hold: a lapse there is PX4's RTL.
 
 Safe state: whenever it gives up control in flight for its own reasons (the
 camera stopped, the battery is low with the platform out of view, the service
 is stopping) it asks for `SafetySettings.hold_mode` (BRAKE by default, never
-RTL: ArduCopter's home is where the vehicle armed, and the platform has moved
-on since).
+RTL: the autopilot's home is where the vehicle armed, and the platform has moved
+on since), as the profile names it (AUTO.LOITER on PX4).
 """
 from __future__ import annotations
 
@@ -32,9 +34,10 @@ from enum import Enum
 
 import numpy as np
 
+from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.config import CoreConfig, require_positive
 from companion.core.cycle_mission import CycleMission
-from companion.core.mission import LANDED_ON_GROUND, MODE_GUIDED, PlatformLost, Signal, State, Transition
+from companion.core.mission import LANDED_ON_GROUND, PlatformLost, Signal, State, Transition
 from companion.core.pipeline import Command, Observation, Pipeline, Telemetry, initial_state
 from companion.core.requests import AutopilotRequest, Disarm, SetMode
 
@@ -150,11 +153,13 @@ class Decision:
 class Supervisor:
     """The service's rules over one pipeline; `cycles` gives the operator signals of the paper's experiments."""
 
-    def __init__(self, config: CoreConfig, safety: SafetySettings, cycles: CycleMission | None = None):
+    def __init__(self, config: CoreConfig, safety: SafetySettings, cycles: CycleMission | None = None,
+                 profile: AutopilotProfile = ARDUPILOT):
         self.config = config
         self.safety = safety
         self.cycles = cycles
-        self.pipeline = Pipeline(config)
+        self.profile = profile
+        self.pipeline = Pipeline(config, profile=profile)
         self.in_control = False          # between takeoff and touchdown, while GUIDED is ours
         self.suspended = False           # not ours until a takeoff signal: the pilot's, or released by us
         self.battery_warned = False      # the low battery has been reported
@@ -165,6 +170,9 @@ class Supervisor:
         self._last_t = -math.inf
         self._out: _Outbox = _Outbox()
         self.refused_senders = 0         # operator commands from ids not in the safety settings
+        self._claim_since: float | None = None   # streaming to take control (PX4's OFFBOARD) since
+        self._asked_t = -math.inf        # the last take-control or hand-over request
+        self._handover: AutopilotRequest | None = None   # the hold asked at the last release
 
     @property
     def state(self) -> State:
@@ -185,7 +193,7 @@ class Supervisor:
         if state == State.LANDED:
             self.in_control = self.suspended = False
         else:
-            ours = telemetry.mode == MODE_GUIDED
+            ours = self.profile.in_control(telemetry.mode)
             self.in_control, self.suspended = ours, not ours
             self._out.say(Severity.WARNING,
                           f"airborne at start: {'re-localizing' if ours else 'waiting for takeoff signal'}")
@@ -213,6 +221,11 @@ class Supervisor:
         self._check_camera(x)
         self._check_battery(x)
         if self.suspended:
+            # Released while still in the companion's mode (PX4 has not confirmed the handover yet): keep
+            # streaming a stop, and ask again, until the heartbeat shows the hold.
+            if self.profile.keep_streaming(tel.mode, tel.armed):
+                self._ask(x.t, self._handover or self.profile.let_go(tel.mode, tel.armed))
+                return self._decision(x.t, None, (0.0, 0.0, 0.0, 0.0))
             return self._decision(x.t, None)
 
         t = max(x.t, self._last_t)
@@ -230,23 +243,46 @@ class Supervisor:
         for event in command.events:
             self._out.say(Severity.WARNING if isinstance(event, PlatformLost) else Severity.INFO, str(event))
 
+        ours = self.profile.in_control(tel.mode)
         if command.state == State.LANDED:
             self.in_control = False
-        elif not self.in_control and tel.mode == MODE_GUIDED:
+        elif not self.in_control and ours:
             self.in_control = True
-        elif self.in_control and tel.mode != MODE_GUIDED:
+        elif self.in_control and not ours:
             self._release(tel, hold=False)
             self._out.say(Severity.WARNING, f"mode {tel.mode}: pilot has control")
             return self._decision(t, command)
+        claiming = self._claim(t, tel.mode, command.state)
         for request in command.requests:
             # On the ground the core asks to disarm whenever the vehicle is armed; only after its own
             # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
             if not isinstance(request, Disarm) or self._touched_down:
                 self._out.requests.append(request)
         setpoint = None
-        if self.in_control and command.v_level is not None:
+        streaming = self.in_control or claiming or self.profile.keep_streaming(tel.mode, tel.armed)
+        if streaming and command.v_level is not None:
             setpoint = (*command.v_level, command.yaw_rate)
+        elif self.profile.keep_streaming(tel.mode, tel.armed):
+            setpoint = (0.0, 0.0, 0.0, 0.0)
         return self._decision(t, command, setpoint)
+
+    def _claim(self, t: float, mode: str, state: State) -> bool:
+        """Whether the companion streams to take control now: on an autopilot that wants the stream running
+        before its mode (PX4's OFFBOARD), from the takeoff (or resume) until the heartbeat shows the mode; the
+        mode is asked once the stream has run long enough."""
+        if self.profile.stream_before_control_s <= 0 or self.in_control or state == State.LANDED:
+            self._claim_since = None
+            return False
+        if self._claim_since is None:
+            self._claim_since = t
+        self._ask(t, self.profile.take_control(mode, t - self._claim_since))
+        return True
+
+    def _ask(self, t: float, request: AutopilotRequest | None) -> None:
+        """A mode request that repeats until the heartbeat shows it, at most once per request_retry_s."""
+        if request is not None and t - self._asked_t >= self.config.mission.request_retry_s:
+            self._asked_t = t
+            self._out.requests.append(request)
 
     # -- operator signals ---------------------------------------------------------------------------
     def _answer(self, command: OperatorCommand, x: StepInputs) -> None:
@@ -277,7 +313,8 @@ class Supervisor:
                 self.suspended = False
                 self.battery_acted = False
                 self._restart_pipeline(State.RELOCALIZING)
-                self._out.requests.append(SetMode(MODE_GUIDED))
+                if self.profile.stream_before_control_s <= 0:     # else _claim asks, once the stream has run
+                    self._out.requests.append(SetMode(self.profile.control_mode))
                 return AckResult.ACCEPTED, "resuming: re-localizing"
             if state != State.LANDED:
                 return AckResult.TEMPORARILY_REJECTED, f"already flying ({state.value})"
@@ -345,10 +382,13 @@ class Supervisor:
         self.in_control = False
         self.suspended = True
         self.pending.clear()
+        self._handover = None
         if hold:
-            mode = self.safety.hold_mode
+            mode = self.profile.hold_mode(self.safety.hold_mode)
+            self._handover = SetMode(mode)
+            self._asked_t = self._last_t
             self._out.say(Severity.WARNING, f"{why}: switching to {mode}")
-            self._out.requests.append(SetMode(mode))
+            self._out.requests.append(self._handover)
 
     def _check_camera(self, x: StepInputs) -> None:
         frozen = x.health.frame_age_s
@@ -388,8 +428,12 @@ class Supervisor:
         return seen is not None and t - seen <= self.config.mission.loss_timeout_s
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def use_profile(self, profile: AutopilotProfile) -> None:
+        """The autopilot is known (its heartbeat, or the configuration): fly its rules from the next start()."""
+        self.profile = profile
+
     def _restart_pipeline(self, state: State) -> None:
-        self.pipeline = Pipeline(self.config, state)
+        self.pipeline = Pipeline(self.config, state, self.profile)
         self._last_t = -math.inf
 
     def _decision(self, t: float, command: Command | None,

@@ -34,6 +34,7 @@ import dataclasses
 import logging
 import math
 import os
+import struct
 import time
 from collections import deque
 from collections.abc import Mapping
@@ -44,6 +45,7 @@ from companion.mavlink.connection import (DEFAULT_COMPONENT, DEFAULT_CONNECTION,
 from companion.mavlink.telemetry import (Attitude, Battery, Home, LocalPosition, Rangefinder, TelemetryHistory,
                                          Vehicle, rangefinder_reading)
 from companion.mavlink.timeline import Timeline
+from companion.core.autopilot_profile import AutopilotProfile, profile_for
 from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
 from companion.core.pipeline import Telemetry
 
@@ -55,9 +57,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-
-# ArduCopter's custom_mode numbers, as pymavlink knows them (the simulator takes them from there too).
-ARDUCOPTER_MODES: dict[str, int] = {name: number for number, name in mavutil.mode_mapping_acm.items()}
 
 # Message rates in Hz of autopilot time; 0 or less turns a message off.
 DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
@@ -104,6 +103,22 @@ _NOT_A_VEHICLE = frozenset({
 _AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4})
 
 
+MAVLINK_MSG_ID_EVENT = 410     # PX4's events (refusal reasons); the pinned dialect does not have it
+_INT_PARAM_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+                      mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+                      mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
+
+
+def decode_param(value: float, param_type: int, bit_packed: bool) -> float:
+    """PARAM_VALUE's float as the parameter's value: PX4 puts an integer's bytes in the float (bit-packed),
+    ArduPilot casts the integer to a float."""
+    fmt = _INT_PARAM_FORMATS.get(param_type)
+    if not bit_packed or fmt is None:
+        return float(value)
+    raw = struct.pack("<f", value)
+    return float(struct.unpack(fmt, raw[:struct.calcsize(fmt)])[0])
+
+
 class CommandTimeout(LinkError):
     """A command got no COMMAND_ACK after all its attempts."""
 
@@ -148,6 +163,7 @@ class LinkCounters:
     heartbeats_missed: int = 0      # expected 1 Hz autopilot heartbeats that did not come
     commands_unsupported: int = 0   # commands for us that we do not take, answered UNSUPPORTED
     autopilot_reboots: int = 0      # the autopilot's clock went back
+    events: int = 0                 # PX4's EVENT messages (id 410, not in the pinned dialect): refusal reasons
 
 
 def _finite(*values: float) -> bool:
@@ -200,7 +216,7 @@ class MavlinkLink:
 
     def __init__(self, spec: ConnectionSpec | str = DEFAULT_CONNECTION, source_system: int | None = None,
                  source_component: int = DEFAULT_COMPONENT, history_s: float = 2.0,
-                 ack_timeout_s: float = 1.0, command_attempts: int = 3):
+                 ack_timeout_s: float = 1.0, command_attempts: int = 3, autopilot: str = "auto"):
         self.spec = spec if isinstance(spec, ConnectionSpec) else parse_connection(spec)
         self.system_id = source_system if source_system is not None else 1
         self._adopt_system_id = source_system is None
@@ -212,6 +228,10 @@ class MavlinkLink:
         self.signals: asyncio.Queue[OperatorSignal] = asyncio.Queue()
         self.target: tuple[int, int] | None = None         # the autopilot's (system, component)
         self.autopilot: int | None = None                  # MAV_AUTOPILOT of its heartbeat
+        self._forced_autopilot = autopilot
+        profile_for(0, autopilot)                          # a bad name fails here, before any connection
+        self.profile: AutopilotProfile | None = None       # from its heartbeat, or forced
+        self._event_mono: float | None = None              # the last EVENT message
         self.history = TelemetryHistory(history_s)
         self.battery: Battery | None = None
         self.ekf: EkfStatus | None = None                  # None: the autopilot does not report it
@@ -227,6 +247,7 @@ class MavlinkLink:
         self._command_locks: dict[int, asyncio.Lock] = {}
         self._timesync_sent: deque[int] = deque(maxlen=8)
         self._heartbeat_mono: float | None = None
+        self._params: dict[str, asyncio.Future] = {}
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "ATTITUDE": self._on_attitude,
@@ -240,6 +261,8 @@ class MavlinkLink:
             "COMMAND_ACK": self._on_command_ack,
             "TIMESYNC": self._on_timesync,
             "STATUSTEXT": self._on_statustext,
+            "GLOBAL_POSITION_INT": self._on_global_position,
+            "PARAM_VALUE": self._on_param_value,
         }
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -438,6 +461,9 @@ class MavlinkLink:
             return
         if isinstance(msg, mavlink.MAVLink_unknown):
             c.unknown_messages += 1
+            if msg.get_msgId() == MAVLINK_MSG_ID_EVENT:
+                c.events += 1
+                self._event_mono = mono
             return
         c.messages_received += 1
         kind = msg.get_type()
@@ -463,6 +489,10 @@ class MavlinkLink:
 
     def _adopt_autopilot(self, msg, source: tuple[int, int]) -> None:
         self.target, self.autopilot = source, msg.autopilot
+        self.profile = profile_for(msg.autopilot, self._forced_autopilot)
+        if self.profile.autopilot_id != msg.autopilot:
+            log.warning("MAVLink %s: autopilot field %d, but the configuration forces the %s profile", self.spec,
+                        msg.autopilot, self.profile.name)
         if self._adopt_system_id:
             self.system_id = self._conn.mav.srcSystem = source[0]
         log.info("MAVLink %s: autopilot %d/%d", self.spec, *source)
@@ -486,8 +516,7 @@ class MavlinkLink:
         was_armed = self.history.vehicle is not None and self.history.vehicle.armed
         armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         self.history.vehicle = Vehicle(
-            self.timeline.at(mono), armed, msg.custom_mode,
-            mavutil.mode_mapping_acm.get(msg.custom_mode, f"MODE_{msg.custom_mode}"),
+            self.timeline.at(mono), armed, msg.custom_mode, self.profile.mode_name(msg.custom_mode),
             self.history.vehicle.landed_state if self.history.vehicle is not None else 0, msg.system_status)
         if armed and not was_armed:
             self._spawn(self._request_home())
@@ -554,6 +583,17 @@ class MavlinkLink:
         if msg.tc1 != 0 and msg.ts1 in self._timesync_sent:
             self._timesync_sent.remove(msg.ts1)
             self._clock_sample(mono, msg.tc1 / 1e9)
+
+    def _on_global_position(self, msg, mono: float) -> None:
+        # PX4's local z is not 0 on the ground and its home drifts between arms: its height above home is
+        # relative_alt. ArduPilot's comes from home and local position, as before.
+        if self.profile is not None and self.profile.height_from_relative_alt:
+            self.history.relative_alt = (self.timeline.at(mono), msg.relative_alt / 1000.0)
+
+    def _on_param_value(self, msg, mono: float) -> None:
+        future = self._params.get(msg.param_id)
+        if future is not None and not future.done():
+            future.set_result(decode_param(msg.param_value, msg.param_type, self.profile.params_bit_packed))
 
     def _on_statustext(self, msg, mono: float) -> None:
         log.info("autopilot says (severity %d): %s", msg.severity, msg.text)
@@ -686,17 +726,46 @@ class MavlinkLink:
         return await self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, DISARM_FORCE_MAGIC if force else 0.0)
 
     async def set_mode(self, name: str) -> CommandResult:
-        """Switch to an ArduCopter mode by name (ARDUCOPTER_MODES); LinkError for any other name."""
-        number = ARDUCOPTER_MODES.get(name.upper())
-        if number is None:
-            raise LinkError(f"set_mode: unknown mode {name!r}; known: {', '.join(ARDUCOPTER_MODES)}")
-        if self.autopilot == mavlink.MAV_AUTOPILOT_PX4:
-            raise LinkError(f"set_mode: PX4 modes are not supported yet (asked for {name})")
-        return await self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, number)
+        """Switch to a mode by the autopilot's name for it (its profile's: GUIDED, AUTO.LOITER...); LinkError
+        for a name it does not know. The ack is not the switch: PX4 acks OFFBOARD and stays where it was
+        without a setpoint stream. The heartbeat tells."""
+        try:
+            params = self._profile().set_mode_params(name)
+        except ValueError as exc:
+            raise LinkError(f"set_mode: {exc}") from None
+        return await self._command(mavlink.MAV_CMD_DO_SET_MODE, *params)
 
     async def takeoff(self, altitude_m: float) -> CommandResult:
         """Guided takeoff to altitude_m above home (ArduCopter takes COMMAND_LONG's altitude as relative)."""
+        if self._profile().climbs_with_setpoints:
+            raise LinkError("takeoff: the PX4 profile climbs in OFFBOARD (NAV_TAKEOFF's param7 is AMSL)")
         return await self._command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m)
+
+    def _profile(self) -> AutopilotProfile:
+        """The autopilot's profile; before its heartbeat, the forced one (ArduPilot's with "auto")."""
+        return self.profile or profile_for(0, self._forced_autopilot)
+
+    async def read_param(self, name: str, timeout_s: float | None = None) -> float:
+        """One parameter's value (PARAM_REQUEST_READ), integers decoded as the autopilot packs them;
+        CommandTimeout if it never answers."""
+        future = self._params.get(name)
+        if future is None or future.done():
+            future = self._params[name] = asyncio.get_running_loop().create_future()
+        try:
+            for _ in range(self.command_attempts):
+                self._to_autopilot().mav.param_request_read_send(*self.target, name.encode("ascii"), -1)
+                try:
+                    return await asyncio.wait_for(asyncio.shield(future), timeout_s or self.ack_timeout_s)
+                except asyncio.TimeoutError:
+                    continue
+        finally:
+            self._params.pop(name, None)
+        raise CommandTimeout(f"PARAM_REQUEST_READ {name}: no PARAM_VALUE from {self.target[0]}/{self.target[1]} "
+                             f"on {self.spec} after {self.command_attempts} attempts")
+
+    def event_since(self, seconds: float) -> bool:
+        """An EVENT message (PX4's refusal reasons, which this pymavlink cannot decode) came in the last seconds."""
+        return self._event_mono is not None and time.monotonic() - self._event_mono <= seconds
 
     async def land(self) -> CommandResult:
         return await self._command(mavlink.MAV_CMD_NAV_LAND)

@@ -161,6 +161,7 @@ class TelemetryHistory:
         self.ranges: History[Rangefinder] = History(span_s, nearest_reading)
         self.vehicle: Vehicle | None = None
         self.home: Home | None = None
+        self.relative_alt: tuple[float | None, float] | None = None   # (t, m): GLOBAL_POSITION_INT, if used
 
     def clear(self) -> None:
         """Forget everything timed: the autopilot rebooted, its clock started again."""
@@ -168,6 +169,7 @@ class TelemetryHistory:
         self.positions.clear()
         self.ranges.clear()
         self.home = None
+        self.relative_alt = None
 
     def at(self, t: float) -> Telemetry:
         """Telemetry for the core at time t (a frame's capture time): attitude and position at t,
@@ -183,7 +185,12 @@ class TelemetryHistory:
             # Either side of t: a reading just after the frame describes it as well as one just before.
             range_age_s=abs(t - rf.t) if rf is not None else math.inf,
             range_min_m=rf.min_m if rf is not None else 0.0,
-            alt_above_home_m=home.p_ned[2] - p_local[2] if home is not None and p_local is not None else None,
+            alt_above_home_m=self._alt_above_home_m(home, p_local),
             armed=veh.armed if veh else False, mode=veh.mode_name if veh else "",
             landed_state=veh.landed_state if veh else 0,
         )
+
+    def _alt_above_home_m(self, home: Home | None, p_local) -> float | None:
+        if self.relative_alt is not None:       # PX4: GLOBAL_POSITION_INT.relative_alt, not its local z
+            return self.relative_alt[1]
+        return home.p_ned[2] - p_local[2] if home is not None and p_local is not None else None
