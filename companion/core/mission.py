@@ -198,6 +198,7 @@ class Mission:
         self.state = state
         if state != State.LANDED:
             self.m.low_range_since = None
+        self.m.on_ground_since = None
         self.m.high_error_since = None
         self.m.final_deadline = self.m.ground_since = None
         self.m.contact = False
@@ -301,8 +302,11 @@ class Mission:
                     return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
                 self._go(State.LANDED, events, "touchdown")
                 m.last_request.clear()
-                requests.append(self._request(x.t, Disarm()))
-                return self._out(None, False, requests, events)
+                if self.profile.may_disarm(0.0):
+                    requests.append(self._request(x.t, Disarm()))
+                    return self._out(None, False, requests, events)
+                # PX4 disarms itself COM_DISARM_LAND after its ON_GROUND: ride the deck until then.
+                return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
             rng = x.range_m if x.range_m is not None else x.height_m
             vz = landing_vz(self.control, rng) if rng is not None else self.control.descent_high_mps
             return self._out(vz, not on_deck_range, requests, events)

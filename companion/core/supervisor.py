@@ -361,6 +361,8 @@ class Supervisor:
             problems.append("autopilot state unknown")
         elif not airborne and tel.armed and tel.landed_state != LANDED_ON_GROUND:
             problems.append("vehicle armed and not on the ground")
+        elif not airborne and self.state == State.LANDED and self.profile.keep_streaming(tel.mode, tel.armed):
+            problems.append("landed: waiting for the autopilot to disarm (COM_DISARM_LAND)")
         if h.position_age_s > s.max_position_age_s:
             problems.append("no local position (EKF)")
         if h.ekf_problem is not None:

@@ -35,8 +35,10 @@ from companion.core.pipeline import Command
 from companion.core.requests import AutopilotRequest
 from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
 from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
+from companion.core.autopilot_profile import ARDUPILOT, PROFILES, AutopilotProfile
 from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
-                                 Mode, PositionTarget, Request, SetMode, Takeoff)
+                                 PositionTarget, Request, SetMode, Takeoff)
+from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.tracking_error import ErrorStats
@@ -91,9 +93,10 @@ class TelemetryLink:
     it at arming; HOME_POSITION is not sent before).
     """
 
-    def __init__(self, autopilot: Autopilot, attitude_rate_hz: float = ATTITUDE_RATE_HZ,
-                 position_rate_hz: float = POSITION_RATE_HZ):
+    def __init__(self, autopilot: Autopilot, profile: AutopilotProfile = ARDUPILOT,
+                 attitude_rate_hz: float = ATTITUDE_RATE_HZ, position_rate_hz: float = POSITION_RATE_HZ):
         self.autopilot = autopilot
+        self.profile = profile
         self.history = TelemetryHistory(HISTORY_S)
         self._sensors = autopilot.world.sensors
         cfg = autopilot.world.config.sensors
@@ -108,11 +111,13 @@ class TelemetryLink:
             h.attitudes.add(Attitude(t, a.roll, a.pitch, a.yaw, (a.rollspeed, a.pitchspeed, a.yawspeed)))
         if self._due(1, t) and s.ekf is not None:
             h.positions.add(LocalPosition(t, s.ekf.p_local, s.ekf.v_local))
+            if self.profile.height_from_relative_alt:          # GLOBAL_POSITION_INT, as often
+                h.relative_alt = (t, self.autopilot.relative_alt_m())
         r = s.range
         if r is not None and (h.ranges.latest is None or r.t > h.ranges.latest.t):
             h.ranges.add(rangefinder_reading(r.t, round(r.distance_m * 100.0), *self._range_limits_cm))
         ap = self.autopilot
-        h.vehicle = Vehicle(t, ap.armed, int(ap.mode), ap.mode.name, int(ap.landed_state), 0)
+        h.vehicle = Vehicle(t, ap.armed, int(ap.mode), self.profile.mode_name(int(ap.mode)), int(ap.landed_state), 0)
         if ap.home_local is not None and (h.home is None or tuple(h.home.p_ned) != tuple(ap.home_local)):
             h.home = Home(t, tuple(float(v) for v in ap.home_local))
 
@@ -141,15 +146,16 @@ class TelemetryLink:
 class CommandLink:
     """What the companion sends, delivered to the autopilot latency_s later, in order."""
 
-    def __init__(self, autopilot: Autopilot, latency_s: float):
+    def __init__(self, autopilot: Autopilot, profile: AutopilotProfile, latency_s: float):
         self.autopilot = autopilot
+        self.profile = profile
         self.latency_s = latency_s
         self.rejected: list[tuple[float, Request]] = []
         self._queue: deque[tuple[float, Request | PositionTarget]] = deque()
 
     def send(self, t: float, decision: Decision) -> None:
         for request in decision.requests:
-            self._queue.append((t + self.latency_s, to_autopilot_request(request)))
+            self._queue.append((t + self.latency_s, to_autopilot_request(request, self.profile)))
         if decision.setpoint is not None:
             *velocity, yaw_rate = decision.setpoint
             target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(velocity),
@@ -165,9 +171,9 @@ class CommandLink:
                 self.rejected.append((t, message))
 
 
-def to_autopilot_request(request: AutopilotRequest) -> Request:
+def to_autopilot_request(request: AutopilotRequest, profile: AutopilotProfile) -> Request:
     if isinstance(request, companion_requests.SetMode):
-        return SetMode(Mode[request.mode])
+        return SetMode(profile.custom_mode(request.mode))
     if isinstance(request, companion_requests.Arm):
         return Arm()
     if isinstance(request, companion_requests.Disarm):
@@ -323,15 +329,16 @@ class LockstepFlight:
                  max_sim_s: float, log_path: Path | str | None = None,
                  progress: Callable[[AttemptResult], None] | None = None, keep_trace: bool = False,
                  physics_dt_s: float = PHYSICS_DT_S, link_latency_s: float = LINK_LATENCY_S,
-                 settle_s: float = SETTLE_S):
+                 settle_s: float = SETTLE_S, autopilot: str = "ardupilot"):
         world_config = dataclasses.replace(scenario.world, seed=seed)
         self.world = World(world_config)
-        self.autopilot = Autopilot(self.world, scenario.autopilot)
+        self.autopilot = make_autopilot(autopilot, self.world, scenario.autopilot)
+        profile = PROFILES[autopilot]
         self.feed = CameraFeed(scenario.camera, world_config.platform, seed)
         self.mission = CycleMission(cycles)
-        self.supervisor = Supervisor(companion_config, companion_config.service.safety, self.mission)
-        self.telemetry = TelemetryLink(self.autopilot)
-        self.link = CommandLink(self.autopilot, link_latency_s)
+        self.supervisor = Supervisor(companion_config, companion_config.service.safety, self.mission, profile)
+        self.telemetry = TelemetryLink(self.autopilot, profile)
+        self.link = CommandLink(self.autopilot, profile, link_latency_s)
         self.judge = AttemptJudge(self.world, self.mission)
         self.errors = ErrorStats()
         self.max_sim_s = max_sim_s

@@ -147,6 +147,8 @@ class _Guided:
 class Autopilot:
     """ArduCopter's rules over a `World`. `step(dt)` runs the controllers and the world."""
 
+    autopilot_id = 3              # MAV_AUTOPILOT_ARDUPILOTMEGA, the HEARTBEAT's autopilot field
+
     def __init__(self, world: World, config: AutopilotConfig | None = None):
         self.world = world
         self.config = config or AutopilotConfig()
@@ -265,10 +267,19 @@ class Autopilot:
             self.ignored_setpoints += 1
             return
         g_prev = self._guided
-        if target.frame not in tuple(Frame):
-            # ArduCopter stops the vehicle on a frame it cannot use.
-            self._guided = _Guided(p_target=self.p_est(), stamp=self.t)
+        g = self._parse_target(target)
+        if g_prev.kind == "takeoff" and self.land_complete:
+            # Still spooling up on the deck: the takeoff goes on and the newest
+            # setpoint takes over once airborne.
+            self._pending = g
             return
+        self._guided = g
+
+    def _parse_target(self, target: PositionTarget) -> _Guided:
+        """A setpoint as what the controller flies, in local NED; a frame it cannot use is a stop (ArduCopter
+        stops the vehicle; PX4 has only these frames too)."""
+        if target.frame not in tuple(Frame):
+            return _Guided(p_target=self.p_est(), stamp=self.t)
         m = target.type_mask
         use_pos = (m & IGNORE_POS) != IGNORE_POS
         use_vel = (m & IGNORE_VEL) != IGNORE_VEL
@@ -294,12 +305,7 @@ class Autopilot:
             g.yaw_target = wrap_pi(target.yaw + (yaw if body else 0.0))
         elif not m & IGNORE_YAW_RATE:
             g.yaw_rate = target.yaw_rate
-        if g_prev.kind == "takeoff" and self.land_complete:
-            # Still spooling up on the deck: the takeoff goes on and the newest
-            # setpoint takes over once airborne.
-            self._pending = g
-            return
-        self._guided = g
+        return g
 
     # -- control loop ---------------------------------------------------------------
     def step(self, dt: float) -> None:
