@@ -14,6 +14,7 @@ import sys
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
 from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.sim.personality import PERSONALITIES
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -71,6 +72,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vx", type=float, metavar="M/S", help="override the UGV's forward speed")
     parser.add_argument("--wz", type=float, metavar="RAD/S", help="override the UGV's yaw rate")
     parser.add_argument("--seed", type=int, help="override the scenario's random seed")
+    add_autopilot_argument(parser)
+
+
+def add_autopilot_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--autopilot", choices=PERSONALITIES, default="ardupilot",
+                        help="which autopilot the mock plays: ArduCopter (default; TCP 5760, 5762, UDP to 14550) "
+                             "or PX4 (TCP 5760, UDP to 14540 for the companion and 14550)")
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -96,8 +104,8 @@ def frame_port_from_args(args: argparse.Namespace) -> int | None:
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         scenario = scenario_from_args(args)
-        runner = Runner(scenario, speedup=args.speedup, endpoints=args.mavlink or DEFAULT_ENDPOINTS,
-                        frame_port=frame_port_from_args(args))
+        runner = Runner(scenario, speedup=args.speedup, endpoints=args.mavlink,
+                        frame_port=frame_port_from_args(args), autopilot=args.autopilot)
     except ScenarioError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
@@ -133,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "$ARDUPILOT_SITL_PARAMS (config/ardupilot/README.md)")
     demo.add_argument("--ship-speed", type=_positive_float, default=0.5, metavar="M/S",
                       help="with --ardupilot: the ship's speed on its 12 m circle (default 0.5)")
+    add_autopilot_argument(demo)
     demo.set_defaults(func=cmd_demo)
     attach = commands.add_parser("attach", add_help=False,
                                  help="a camera world for a real ArduPilot SITL: frames from its truth, touchdowns "
@@ -176,6 +185,7 @@ def add_campaign_parser(commands) -> None:
     campaign.add_argument("--sim", metavar="NAME_OR_YAML",
                           help="simulator scenario to start from (config/scenarios/NAME.yaml or a YAML file; "
                                "default: built-in defaults); the campaign sets the UGV's path")
+    add_autopilot_argument(campaign)
     predict = campaign.add_mutually_exclusive_group()
     predict.add_argument("--no-prediction", dest="prediction", action="store_false", default=None,
                          help="fly without the Kalman prediction (section 3.3.2)")
@@ -203,7 +213,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     try:
         settings = campaign.CampaignSettings(
             scenario=args.scenario, controller=args.controller, vx=args.vx, wz=args.wz, cycles=args.cycles,
-            runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim)
+            runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim, autopilot=args.autopilot)
         base = load_scenario(args.sim)
         jobs = campaign.campaign_jobs(settings, base, log_dir, keep_trace=args.plot)
         if log_dir:
@@ -250,7 +260,8 @@ def _json_safe(value):
 def cmd_demo(args: argparse.Namespace) -> int:
     if args.ardupilot is None:
         from sitl_mock.lab.demo import main as demo_main
-        return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim")
+        return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim",
+                         autopilot=args.autopilot)
     from sitl_mock.lab.ardupilot_demo import SitlError, run_ardupilot_demo
     try:
         ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",

@@ -49,6 +49,7 @@ class CampaignSettings:
     prediction: bool | None = None      # None: lifelong as configured, same-start both
     seed: int = 1
     sim: str | None = None              # simulator scenario (name or YAML) the campaign starts from
+    autopilot: str = "ardupilot"        # the mock's personality: ardupilot or px4
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -71,6 +72,7 @@ class Job:
     log_path: str | None = None
     keep_trace: bool = False
     single_thread: bool = False         # one OpenCV thread: the flights share the cores
+    autopilot: str = "ardupilot"
 
 
 # -- building the jobs ----------------------------------------------------------------------
@@ -108,6 +110,7 @@ def lifelong_jobs(settings: CampaignSettings, base: Scenario, log_dir: Path | No
         config=config, cycles=CycleConfig(attempts=settings.cycles, **LIFELONG_CYCLES), seed=settings.seed,
         max_sim_s=settings.cycles * MAX_SIM_PER_ATTEMPT_S + MAX_SIM_MARGIN_S,
         log_path=str(log_dir / f"{slug}.csv") if log_dir else None, keep_trace=keep_trace,
+        autopilot=settings.autopilot,
     )]
 
 
@@ -139,7 +142,7 @@ def same_start_jobs(settings: CampaignSettings, base: Scenario, log_dir: Path | 
                 scenario=scenario, config=config, cycles=cycles, seed=seed,
                 max_sim_s=3 * MAX_SIM_PER_ATTEMPT_S + MAX_SIM_MARGIN_S,
                 log_path=str(log_dir / f"{slug}.csv") if log_dir else None,
-                keep_trace=keep_trace and seed == settings.seed,
+                keep_trace=keep_trace and seed == settings.seed, autopilot=settings.autopilot,
             ))
     return jobs
 
@@ -181,7 +184,7 @@ def run_job(job: Job) -> FlightResult:
         print(f"{job.label}: attempt {attempt.index}/{total}: {describe(attempt)}", file=sys.stderr, flush=True)
 
     result = run_flight(job.scenario, job.config, job.cycles, job.seed, job.max_sim_s, job.log_path, progress,
-                        keep_trace=job.keep_trace)
+                        keep_trace=job.keep_trace, autopilot=job.autopilot)
     print(f"{job.label}: done: {result.successful_landings}/{len(result.attempts)} landed, "
           f"{result.relocalizations} re-localizations, {result.ground_touchdowns} ground touchdowns, "
           f"{result.crashes} crashes; {result.sim_time_s:.0f} s simulated in {result.wall_time_s:.0f} s",
@@ -235,7 +238,7 @@ def campaign_settings_dict(settings: CampaignSettings, base: Scenario) -> dict:
         prediction = load_config(settings.controller).prediction.enabled
     out = {"scenario": settings.scenario, "vx": vx, "wz": wz, "cycles": settings.cycles,
            "controller": settings.controller, "prediction": "both" if prediction is None else prediction,
-           "seed": settings.seed}
+           "seed": settings.seed, "autopilot": settings.autopilot}
     if settings.scenario == "same-start":
         out["runs"] = settings.runs
     out["simulator"] = settings.sim or "built-in defaults"

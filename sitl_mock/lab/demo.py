@@ -86,13 +86,14 @@ def companion_command(mavlink_port: int, frame_address: tuple[str, int], cycles:
 
 def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, timeout_s: float = 240.0,
              config: str = "sim", scenario: str | None = None, log_dir: Path | None = None,
-             echo=print) -> tuple[bool, str]:
+             echo=print, autopilot: str = "ardupilot") -> tuple[bool, str]:
     """Fly the demo; (all landed on the platform, the summary line)."""
     truth = Truth()
     runner = Runner(load_scenario(scenario), speedup=speedup,
-                    endpoints=["tcpin:127.0.0.1:0", "udpout:127.0.0.1:14550"], frame_port=0, observer=truth)
+                    endpoints=["tcpin:127.0.0.1:0", "udpout:127.0.0.1:14550"], frame_port=0, observer=truth,
+                    autopilot=autopilot)
     port = runner.server.tcp_ports[0]
-    echo(f"sitl-mock demo: mock at {speedup:g}x real time, MAVLink on tcp:127.0.0.1:{port} (a ground station "
+    echo(f"sitl-mock demo: mock ({autopilot}) at {speedup:g}x real time, MAVLink on tcp:127.0.0.1:{port} (a ground station "
          f"on udp 14550 can watch), camera on tcp:{runner.frame_address[0]}:{runner.frame_address[1]}")
     own_dir = tempfile.TemporaryDirectory(prefix="companion-demo-") if log_dir is None else None
     log_dir = Path(own_dir.name) if own_dir is not None else log_dir
@@ -168,7 +169,9 @@ class OutputRelay(threading.Thread):
             self.echo("  | " + line)
 
 
-def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, config: str = "sim") -> int:
-    ok, summary = run_demo(speedup, cycles, config=config, echo=lambda text: print(text, flush=True))
+def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, config: str = "sim",
+         autopilot: str = "ardupilot") -> int:
+    ok, summary = run_demo(speedup, cycles, config=config, echo=lambda text: print(text, flush=True),
+                           autopilot=autopilot)
     print(summary, flush=True)
     return 0 if ok else 1

@@ -231,6 +231,7 @@ class _Schedule:
     interval_s: dict[int, float] = field(default_factory=lambda: {_ID["HEARTBEAT"]: HEARTBEAT_INTERVAL_S})
     stream_hz: dict[int, float] = field(default_factory=dict)
     next_due: dict[int, float] = field(default_factory=dict)
+    defaults_s: dict[int, float] = field(default_factory=dict)   # what streams unasked (PX4), and interval 0
 
     def set_stream(self, stream_id: int, rate_hz: float) -> None:
         groups = list(STREAM_GROUPS) if stream_id == mavlink.MAV_DATA_STREAM_ALL else [stream_id]
@@ -259,6 +260,8 @@ class _Schedule:
     def _default(self, msg_id: int) -> float | None:
         if msg_id == _ID["HEARTBEAT"]:
             return HEARTBEAT_INTERVAL_S
+        if msg_id in self.defaults_s:
+            return self.defaults_s[msg_id]
         for group, members in STREAM_GROUPS.items():
             if msg_id in members and self.stream_hz.get(group, 0.0) > 0:
                 return 1.0 / self.stream_hz[group]
@@ -419,7 +422,7 @@ class MavlinkServer:
             sock.setblocking(False)
             # Telemetry is many small messages; send each at once.
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client = _Client(_TcpLink(sock, f"tcp {host}:{port}"), _new_parser())
+            client = _Client(_TcpLink(sock, f"tcp {host}:{port}"), _new_parser(), self._new_schedule())
             self._add_client(client)
             self._selector.register(sock, selectors.EVENT_READ, functools.partial(self._read_tcp, client))
 
@@ -427,9 +430,13 @@ class MavlinkServer:
         key = (sock.fileno(), address)
         client = self._udp_peers.get(key)
         if client is None:
-            client = self._udp_peers[key] = _Client(_UdpLink(sock, address), _new_parser())
+            client = self._udp_peers[key] = _Client(_UdpLink(sock, address), _new_parser(), self._new_schedule())
             self._add_client(client)
         return client
+
+    def _new_schedule(self) -> _Schedule:
+        """A new link's schedule: like ArduCopter, nothing but HEARTBEAT until asked."""
+        return _Schedule()
 
     def _add_client(self, client: _Client) -> None:
         self._clients.append(client)

@@ -18,7 +18,9 @@ from sitl_mock.wire.background import BackgroundLoop
 from sitl_mock.sim.autopilot import Autopilot
 from sitl_mock.sim.camera_feed import CameraFeed
 from sitl_mock.wire.frame_stream import FrameServer
+from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
+from sitl_mock.wire.px4_mavlink_server import PX4_ENDPOINTS, Px4MavlinkServer
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.world import World
 
@@ -59,10 +61,10 @@ class Runner(BackgroundLoop):
     thread_name = "sitl-mock"
 
     def __init__(self, scenario: Scenario, speedup: float = 1.0,
-                 endpoints: list[str] | tuple[str, ...] = DEFAULT_ENDPOINTS,
+                 endpoints: list[str] | tuple[str, ...] | None = None,
                  frame_port: int | None = DEFAULT_FRAME_PORT, physics_dt: float = DEFAULT_PHYSICS_DT_S,
                  frame_host: str = "127.0.0.1", origin: GeoOrigin = GeoOrigin(),
-                 observer: Callable[[World, Autopilot], None] | None = None):
+                 observer: Callable[[World, Autopilot], None] | None = None, autopilot: str = "ardupilot"):
         if not speedup >= 0.0:
             raise ValueError(f"speedup must be >= 0 (0 = as fast as possible), got {speedup}")
         if not physics_dt > 0.0:
@@ -71,8 +73,12 @@ class Runner(BackgroundLoop):
         self.physics_dt = physics_dt
         self.observer = observer
         self.world = World(scenario.world)
-        self.autopilot = Autopilot(self.world, scenario.autopilot)
-        self.server = MavlinkServer(self.autopilot, endpoints, origin)
+        self.autopilot = make_autopilot(autopilot, self.world, scenario.autopilot)
+        # Each personality's ports by default: ArduPilot SITL's, or PX4's (UDP 14540 for the companion).
+        if autopilot == "px4":
+            self.server = Px4MavlinkServer(self.autopilot, endpoints or PX4_ENDPOINTS, origin)
+        else:
+            self.server = MavlinkServer(self.autopilot, endpoints or DEFAULT_ENDPOINTS, origin)
         try:
             self.camera = None if frame_port is None else FramePublisher(
                 CameraFeed(scenario.camera, scenario.world.platform, scenario.world.seed), frame_host, frame_port)
