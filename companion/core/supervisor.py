@@ -205,9 +205,12 @@ class Supervisor:
         return self._decision(t, None)
 
     def stop(self, t: float, telemetry: Telemetry, why: str) -> Decision:
-        """The service is stopping: in control, hold."""
+        """The service is stopping: in control, hold; else, still in the companion's mode (PX4's OFFBOARD, landed
+        and disarmed), hand the vehicle over."""
         if self.in_control:
             self._release(telemetry, hold=True, why=why)
+        elif (hand_over := self.profile.let_go(telemetry.mode, telemetry.armed)) is not None:
+            self._out.requests.append(hand_over)
         return self._decision(t, None)
 
     # -- one step -------------------------------------------------------------------------------------
