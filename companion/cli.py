@@ -195,7 +195,7 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     print(f"  tracking at {c.control.tracking_height_m:g} m, takeoff to {c.mission.takeoff_altitude_m:g} m, "
           f"loss timeout {c.mission.loss_timeout_s:g} s; cycles {c.cycles.attempts}")
     s = c.service
-    print(f"  service: autopilot {s.link.connect}, camera {s.camera.source}; hold mode {s.safety.hold_mode}, "
+    print(f"  service: autopilot {s.link.autopilot} on {s.link.connect}, camera {s.camera.source}; hold mode {s.safety.hold_mode}, "
           f"battery low at {s.safety.battery_low_pct:g} %; logs in {s.log.folder}")
     return 0
 

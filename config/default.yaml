@@ -69,6 +69,7 @@ cycles:                         # section 4.2.3
 service:                        # the flight service around the core (companion run); not in the paper
   link:                         # MAVLink to the autopilot
     connect: tcp:127.0.0.1:5760 # pymavlink form; --connect overrides it
+    autopilot: auto             # auto (the HEARTBEAT's autopilot field), ardupilot or px4 (config/px4.yaml)
     component_id: 191           # MAV_COMP_ID_ONBOARD_COMPUTER: operator signals are addressed to it
     setpoint_rate_hz: 20.0      # velocity setpoints resent at this rate while in control (>= 10)
     setpoint_hold_s: 0.5        # a setpoint older than this is replaced by a stop
