@@ -389,7 +389,8 @@ class LockstepFlight:
         decision = self.supervisor.step(inputs)
         self.relocalizations += sum(c.after == State.RELOCALIZING for c in decision.transitions)
         self.state = decision.state
-        if self.mission.done and self.done_t is None:
+        # Done once the last touchdown is disarmed: PX4 disarms itself 2 s after it (COM_DISARM_LAND).
+        if self.mission.done and self.done_t is None and not self.autopilot.armed:
             self.done_t = self.world.t
         self.link.send(self.world.t, decision)
         self.last_decision = decision
