@@ -13,7 +13,7 @@ import sys
 
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
-from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.lab.scenarios import ScenarioError, campaign_base, load_scenario
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -175,7 +175,7 @@ def add_campaign_parser(commands) -> None:
     campaign.add_argument("--seed", type=int, default=1, help="random seed of the (first) flight (default 1)")
     campaign.add_argument("--sim", metavar="NAME_OR_YAML",
                           help="simulator scenario to start from (config/scenarios/NAME.yaml or a YAML file; "
-                               "default: built-in defaults); the campaign sets the UGV's path")
+                               "default: built-in defaults with the paper's 2 m/s horizontal limit); the campaign sets the UGV's path")
     predict = campaign.add_mutually_exclusive_group()
     predict.add_argument("--no-prediction", dest="prediction", action="store_false", default=None,
                          help="fly without the Kalman prediction (section 3.3.2)")
@@ -204,7 +204,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         settings = campaign.CampaignSettings(
             scenario=args.scenario, controller=args.controller, vx=args.vx, wz=args.wz, cycles=args.cycles,
             runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim)
-        base = load_scenario(args.sim)
+        base = campaign_base(args.sim)
         jobs = campaign.campaign_jobs(settings, base, log_dir, keep_trace=args.plot)
         if log_dir:
             log_dir.mkdir(parents=True, exist_ok=True)

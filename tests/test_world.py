@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 from sitl_mock.sim.platform import PlatformConfig
 from sitl_mock.sim.sensors import SensorConfig
 from sitl_mock.sim.ugv import UgvConfig
-from sitl_mock.sim.vehicle import GRAVITY_MPS2, VehicleCommand
+from sitl_mock.sim.vehicle import GRAVITY_MPS2, MODELS, ArduCopterConfig, MulticopterConfig, VehicleCommand
 from sitl_mock.sim.world import WindConfig, World, WorldConfig
 
 DT = 1 / 120
@@ -26,27 +27,49 @@ def airborne_world(height_m: float = 4.0, **kw) -> World:
     return w
 
 
-def test_velocity_setpoint_is_reached_with_a_lag():
+def test_velocity_setpoint_is_reached_as_arducopter_reaches_it():
+    # The recording (data/README.md): a 1 m/s step reaches 63 % in 0.70-0.74 s, 90 % in 1.1-1.3 s.
     w = airborne_world()
+    fly(w, 0.6, v=(1.0, 0.0, 0.0))
+    assert 0.4 < w.truth.v_world[0] < 0.63
+    fly(w, 0.2, v=(1.0, 0.0, 0.0))
+    assert 0.63 < w.truth.v_world[0] < 0.8
+    fly(w, 5.0, v=(1.0, 0.0, 0.0))
+    assert w.truth.v_world[0] == pytest.approx(1.0, abs=0.03)   # the position loop catches up: ArduCopter's 3 %
+
+
+def test_the_first_order_vehicle_reaches_the_setpoint_with_its_lag():
+    w = airborne_world(vehicle=MulticopterConfig(model="first_order"))
     fly(w, 0.35, v=(1.0, 0.0, 0.0))
     assert 0.4 < w.truth.v_world[0] < 0.9          # not there yet after one time constant
     fly(w, 3.0, v=(1.0, 0.0, 0.0))
     assert w.truth.v_world[0] == pytest.approx(1.0, abs=0.01)
 
 
-def test_horizontal_speed_is_limited_to_2_mps():
-    w = airborne_world()
-    fly(w, 5.0, v=(3.0, 3.0, 0.0))
-    assert math.hypot(*w.truth.v_world[:2]) == pytest.approx(2.0, abs=0.01)
+@pytest.mark.parametrize("model", MODELS)
+def test_horizontal_speed_is_limited_to_the_configured_limit(model):
+    w = airborne_world(vehicle=MulticopterConfig(model=model, vmax_xy_mps=2.0))
+    fly(w, 6.0, v=(3.0, 3.0, 0.0))
+    # The setpoint is limited; ArduCopter's position loop overshoots it by up to 3 % (2.05 at 2 m/s recorded).
+    assert math.hypot(*w.truth.v_world[:2]) == pytest.approx(2.0, abs=0.06 if model == "arducopter" else 0.01)
 
 
-def test_accelerating_forward_pitches_nose_down():
-    w = airborne_world()
-    fly(w, 0.3, v=(2.0, 0.0, 0.0))
+def test_arducopters_own_horizontal_limit_is_wpnav_speed():
+    w = airborne_world(vehicle=MulticopterConfig(arducopter=ArduCopterConfig(WPNAV_SPEED=300.0)))
+    fly(w, 8.0, v=(5.0, 0.0, 0.0))
+    assert w.truth.v_world[0] == pytest.approx(3.0, abs=0.01)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_accelerating_forward_pitches_nose_down(model):
+    w = airborne_world(vehicle=MulticopterConfig(model=model))
+    fly(w, 0.4, v=(2.0, 0.0, 0.0))
     assert w.truth.pitch < math.radians(-5)
     assert abs(w.truth.roll) < 1e-6
-    fly(w, 4.0, v=(2.0, 0.0, 0.0))
-    assert abs(w.truth.pitch) < math.radians(0.5)   # steady speed: level again
+    fly(w, 5.0, v=(2.0, 0.0, 0.0))
+    # Steady speed: level but for what holds the drag (ArduCopter's recording: 3.7 deg at 2 m/s).
+    drag = w.config.vehicle.arducopter.drag_per_s * 2.0 if model == "arducopter" else 0.0
+    assert w.truth.pitch == pytest.approx(-math.atan2(drag, GRAVITY_MPS2), abs=math.radians(0.5))
 
 
 def test_drone_resting_on_deck_rides_with_it():
@@ -127,11 +150,24 @@ def test_battery_drains_faster_in_flight():
     assert w.sensors.battery.remaining_pct < 100
 
 
-def test_wind_pushes_a_hovering_drone():
-    w = airborne_world(wind=WindConfig(north_mps=3.0))
+def test_wind_pushes_a_hovering_first_order_drone():
+    w = airborne_world(wind=WindConfig(north_mps=3.0), vehicle=MulticopterConfig(model="first_order"))
     x0 = w.truth.p_world[0]
     fly(w, 10.0)
     assert w.truth.p_world[0] - x0 > 1.0
+
+
+def test_arducopter_holds_its_position_in_wind_after_a_transient():
+    # Its position loop and velocity integrator take the wind out, as ArduCopter's do.
+    w = airborne_world()
+    x0 = w.truth.p_world[0]
+    w.config = dataclasses.replace(w.config, wind=WindConfig(north_mps=3.0))
+    fly(w, 1.0)
+    pushed = w.truth.p_world[0] - x0
+    assert pushed > 0.05                         # the gust moves it first
+    fly(w, 15.0)
+    assert abs(w.truth.p_world[0] - x0) < 0.2 * pushed
+    assert w.truth.pitch > math.radians(3)      # nose up into the wind (3 m/s at 0.27 /s of drag: 4.7 deg)
 
 
 def test_same_seed_same_world():

@@ -1,6 +1,7 @@
 # The default scenario: the drone disarmed on the deck, the UGV driving a
 # circle at (0.5 m/s, 0.05 rad/s), as in the paper's section 4.2.1/4.2.3.
-# Every key is optional; left out, it keeps the simulator's default.
+# Every key is optional; left out, it keeps the simulator's default. This
+# file is the built-in defaults but for the horizontal speed limit, the paper's.
 world:
   seed: 0
   ugv:
@@ -13,8 +14,8 @@ world:
     size_m: 1.0               # paper: 1.0 x 1.0 m red box
     height_m: 0.5             # paper: 0.497 m
   vehicle:
-    tau_s: 0.35               # velocity-loop lag of an AR.Drone-class quad
-    vmax_xy_mps: 2.0          # tum_simulator's limits
+    model: arducopter         # arducopter (GUIDED, fitted to ArduCopter SITL) | first_order (AR.Drone-class lag)
+    vmax_xy_mps: 2.0          # the paper's AR.Drone in tum_simulator (ArduCopter's own: WPNAV_SPEED)
     vmax_z_mps: 5.0
   sensors:
     rangefinder_rate_hz: 10.0

@@ -1,5 +1,7 @@
 # A harder day than the paper's: 2 m/s mean wind from the south-west with gusts.
 world:
+  vehicle:
+    vmax_xy_mps: 2.0          # the paper's AR.Drone (tum_simulator)
   ugv:
     trajectory: circular
   wind:

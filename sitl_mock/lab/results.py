@@ -21,7 +21,7 @@ from pathlib import Path
 from companion.config_loader import ConfigError
 from sitl_mock.lab.campaign import (CampaignSettings, campaign_jobs, controller_config, machine, run_jobs,
                                 same_start_summary, simulator_settings)
-from sitl_mock.sim.scenario import Scenario
+from sitl_mock.lab.scenarios import paper_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "docs" / "results.md"
@@ -120,7 +120,7 @@ def git_commit() -> str:
 
 
 def render(command: str, cycles: int, runs: int, flights: dict, boxes: list[tuple[str, dict]], wall_s: float) -> str:
-    base = Scenario()
+    base = paper_scenario()
     sim = simulator_settings(base)
     lines = [
         "# Results: our simulation next to the paper's",
@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m sitl_mock.lab.results " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
         plan = build_plan(args.cycles, args.runs, args.seed)
-        jobs_per_campaign = [campaign_jobs(settings, Scenario()) for settings in plan]
+        jobs_per_campaign = [campaign_jobs(settings, paper_scenario()) for settings in plan]
     except ConfigError as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     wall0 = time.perf_counter()

@@ -4,6 +4,7 @@ Any key left out keeps its default; errors name the key, as they do for the comp
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from companion.config_loader import ConfigError, build, find_yaml, read_yaml
@@ -11,10 +12,25 @@ from sitl_mock.sim.scenario import Scenario
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 ScenarioError = ConfigError
+# The paper flew an AR.Drone in tum_simulator, whose horizontal speed limit this is; its experiments
+# (config/scenarios/*, the campaigns of Table 2 and Figure 10) keep it, on whichever vehicle model.
+PAPER_VMAX_XY_MPS = 2.0
 
 
 def scenario_from_dict(data: dict) -> Scenario:
     return build(Scenario, data, "scenario")
+
+
+def paper_scenario() -> Scenario:
+    """The built-in world with the paper's horizontal speed limit: what campaigns start from without --sim."""
+    base = Scenario()
+    vehicle = dataclasses.replace(base.world.vehicle, vmax_xy_mps=PAPER_VMAX_XY_MPS)
+    return dataclasses.replace(base, world=dataclasses.replace(base.world, vehicle=vehicle))
+
+
+def campaign_base(sim: str | None) -> Scenario:
+    """The scenario a campaign starts from: the named one, else the paper's (`paper_scenario`)."""
+    return paper_scenario() if sim is None else load_scenario(sim)
 
 
 def load_scenario(name_or_path: str | None = None) -> Scenario:

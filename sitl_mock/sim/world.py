@@ -106,6 +106,7 @@ class World:
         s = self.vehicle.state
         if self.contact and cmd.motors_on and cmd.v_world_sp[2] < -LIFTOFF_CLIMB_MPS:
             self.contact = None                       # lift-off
+            self.vehicle.reset()                      # the controller starts from the deck's motion
         if self.contact == "deck":
             self._ride_deck()
         elif self.contact == "ground":
@@ -142,6 +143,8 @@ class World:
         surface_z = self.surface_z_below()
         if s.p_world[2] < surface_z:
             return
+        if s.p_world[2] == surface_z and s.v_world[2] <= 0.0:
+            return          # on the surface and not sinking into it: lifting off (the climb starts from rest)
         d = self.deck_pose()
         on_deck = surface_z < 0.0
         v_surface = self.ugv.v_world() if on_deck else np.zeros(3)
