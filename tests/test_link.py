@@ -419,8 +419,8 @@ def test_guided_takeoff_climbs_then_level_velocity_moves_north_until_the_hold_st
             start = link.local_position
             await sim_seconds(link, 2.0)
             moved = link.local_position
-            # 1 m/s for 2 s less the airframe's ~0.35 s velocity lag.
-            assert moved.p_ned[0] - start.p_ned[0] == pytest.approx(1.65, abs=0.35)
+            # 1 m/s for 2 s less the ArduCopter airframe's ~0.7 s behind the step (the model, from hover: 1.31 m).
+            assert moved.p_ned[0] - start.p_ned[0] == pytest.approx(1.31, abs=0.35)
             assert abs(moved.p_ned[1] - start.p_ned[1]) < 0.2
             # Past ArduCopter's 3 s setpoint timeout the stream keeps it going; past hold_s it sends a stop.
             await sim_seconds(link, 1.5)
