@@ -331,13 +331,14 @@ def test_guided_flight_takeoff_velocity_timeout_loiter_and_land(gcs):
     wait_until(gcs, "LOCAL_POSITION_NED", lambda m: m.z < -3.9, sim_timeout_s=15)
     positions(gcs, 2.0)            # settle at 4 m
 
-    # 0.5 m/s north for 10 s, a setpoint on every 10 Hz position report. Expected 0.5 * (10 - tau) = 4.8 m
-    # with the airframe's 0.35 s velocity lag; +-0.4 m covers EKF noise and drift (a few cm), the 0.1 s
-    # sampling of the reports (5 cm), and the sim time the first setpoint spends on the wire.
+    # 0.5 m/s north for 10 s, a setpoint on every 10 Hz position report. Expected 0.5 * (10 - 0.6) = 4.7 m:
+    # ArduCopter's input shaping puts the desired position ~0.6 s behind the setpoints and its position loop
+    # holds the airframe to it (the model from hover: 4.71 m); +-0.4 m covers EKF noise and drift (a few cm),
+    # the 0.1 s sampling of the reports (5 cm), and the sim time the first setpoint spends on the wire.
     legs = positions(gcs, 10.0, each=lambda m: send_velocity(gcs, 0.5, 0, 0))
     t_last = legs[-2].time_boot_ms            # the last setpoint went out on this report
     north, east = legs[-1].x - legs[0].x, legs[-1].y - legs[0].y
-    assert north == pytest.approx(4.8, abs=0.4)
+    assert north == pytest.approx(4.7, abs=0.4)
     assert abs(east) < 0.3
 
     # No more setpoints: ArduCopter keeps the last velocity for GUID_TIMEOUT (3 s), then stops.
