@@ -12,7 +12,18 @@ from sitl_mock.sim.faults import CameraFaultModel, CameraFaults, Faults, LinkFau
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.wire.faulty_link import FaultyLink
 from tests.flight_rig import Rig
-from tests.test_app import deck_offset_m, take_off
+from tests.test_app import TAKEOFF_TO_TRACKING_S, deck_offset_m, take_off
+
+
+def take_off_over_a_lossy_link(rig: Rig) -> None:
+    """As a ground station on a lossy radio does: the takeoff signal again while the vehicle is still on the
+    deck (each signal is 3 sends; at 10 % loss each way all 3 are lost about once in 140 signals)."""
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+    rig.wait_for(lambda: rig.service.preflight() == [], 10.0, "preflight checks pass")
+    for _ in range(5):
+        if rig.signal_quietly("takeoff") == "ACCEPTED" or rig.service.supervisor.pipeline.state.value != "LANDED":
+            break
+    rig.wait_state("TRACKING", TAKEOFF_TO_TRACKING_S)
 
 
 def test_random_loss_loses_about_its_share_and_the_same_seed_loses_the_same_messages():
@@ -106,7 +117,7 @@ def test_the_companion_tracks_through_a_lossy_delayed_link_with_garbage_and_drop
                     camera=CameraFaults(drop_pct=10.0))
     rig = Rig(dataclasses.replace(Scenario(), faults=faults))
     try:
-        take_off(rig)
+        take_off_over_a_lossy_link(rig)
         rig.wait_for(lambda: deck_offset_m(rig) < 0.6, 20.0, "following the deck")
         t0 = rig.world.t
         rig.wait_for(lambda: rig.world.t > t0 + 10.0, 20.0, "10 s of tracking")
