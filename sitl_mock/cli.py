@@ -14,6 +14,7 @@ import sys
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
 from sitl_mock.lab.scenarios import ScenarioError, load_scenario
+from sitl_mock.lab.sweep_cli import add_sweep_parser
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -139,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "judged (`sitl-mock attach --help`)")
     attach.set_defaults(func=None)
     add_campaign_parser(commands)
+    add_sweep_parser(commands)
     return parser
 
 

@@ -188,6 +188,7 @@ class AttemptResult:
     surface: str | None                 # where it touched down: deck, ground (None: it did not)
     touchdown_error_m: float | None     # drone centre to deck centre at the touchdown on the deck
     crashed: bool = False
+    touchdown_distance_m: float | None = None   # the same at the touchdown on whatever surface (ground too)
 
 
 class AttemptJudge:
@@ -225,12 +226,13 @@ class AttemptJudge:
     def _judge(self, index: int, attempt, disarm) -> AttemptResult:
         end = attempt.end_t if attempt.end_t is not None else self.world.t
         touchdown = next((td for td in reversed(self.world.touchdowns) if attempt.start_t <= td.t <= end), None)
-        error = float(math.hypot(*touchdown.offset_deck_m)) if touchdown is not None and touchdown.on_deck else None
+        distance = float(math.hypot(*touchdown.offset_deck_m)) if touchdown is not None else None
+        error = distance if touchdown is not None and touchdown.on_deck else None
         success = (attempt.outcome == "touchdown" and touchdown is not None and touchdown.on_deck
                    and not touchdown.crashed and disarm is not None and disarm[1] == "deck")
         return AttemptResult(index, attempt.start_t, attempt.end_t, attempt.outcome, success,
                              touchdown.surface if touchdown else None, error,
-                             touchdown.crashed if touchdown else False)
+                             touchdown.crashed if touchdown else False, distance)
 
 
 # -- the result ---------------------------------------------------------------------------
@@ -265,6 +267,9 @@ class FlightResult:
     (world.contact is None): the rests on the deck between attempts, where
     the error is the fixed offset of the touchdown and the drone does not
     fly, are left out, since counting them would flatter the MAE.
+    `tracking_errors` are the same from the first frame in TRACKING on (the
+    takeoff climb left out too): for a one-attempt flight, tracking and
+    landing up to the touchdown.
     """
 
     attempts: tuple[AttemptResult, ...]
@@ -277,6 +282,7 @@ class FlightResult:
     crashes: int
     rejected_requests: int
     frames: int
+    tracking_errors: ErrorStats = dataclasses.field(default_factory=ErrorStats)
     trace: tuple[LogRow, ...] = ()
 
     @property
@@ -334,6 +340,7 @@ class LockstepFlight:
         self.link = CommandLink(self.autopilot, link_latency_s)
         self.judge = AttemptJudge(self.world, self.mission)
         self.errors = ErrorStats()
+        self.tracking_errors = ErrorStats()
         self.max_sim_s = max_sim_s
         self.physics_dt_s = physics_dt_s
         self.settle_s = settle_s
@@ -391,6 +398,8 @@ class LockstepFlight:
         truth = self._truth_at_capture.pop(frame.seq)
         if truth.airborne:
             self.errors.add(truth.error_x, truth.error_y)
+            if self.tracking_errors.n or self.state == State.TRACKING:
+                self.tracking_errors.add(truth.error_x, truth.error_y)
         if self._log or self._trace is not None:
             row = _log_row(truth, decision)
             if self._log:
@@ -427,6 +436,7 @@ class LockstepFlight:
             wall_time_s=time.perf_counter() - self._wall0,
             relocalizations=self.relocalizations,
             errors=dataclasses.replace(self.errors),
+            tracking_errors=dataclasses.replace(self.tracking_errors),
             ground_touchdowns=sum(td.surface == "ground" for td in tds),
             crashes=sum(td.crashed for td in tds),
             rejected_requests=len(self.link.rejected),
