@@ -198,7 +198,10 @@ def sweep_from_dict(data: dict, where: str = "sweep", source: str = "") -> Sweep
         raise SweepError(f"{where}.cycle: expected a mapping, got {cycle_data!r}")
     if "attempts" in cycle_data:
         raise SweepError(f"{where}.cycle.attempts: every sweep attempt is one cycle; set the top-level attempts")
-    cycle = build(CycleConfig, {**DEFAULT_CYCLE, **cycle_data, "attempts": 1}, f"{where}.cycle")
+    try:
+        cycle = build(CycleConfig, {**DEFAULT_CYCLE, **cycle_data, "attempts": 1}, f"{where}.cycle")
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
     max_sim_s = data.get("max_sim_s", DEFAULT_MAX_SIM_S)
     if not isinstance(max_sim_s, (int, float)) or isinstance(max_sim_s, bool) or not max_sim_s > 0:
         raise SweepError(f"{where}.max_sim_s: expected a number of seconds above 0, got {max_sim_s!r}")
