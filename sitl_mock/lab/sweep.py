@@ -326,6 +326,11 @@ def ray_available() -> bool:
     return True
 
 
+def choose_executor(jobs: int | None, address: str | None) -> str:
+    """"ray" for --address, or with ray installed and no --jobs; else "pool"."""
+    return "ray" if address or (jobs is None and ray_available()) else "pool"
+
+
 def run_pool(sweep: Sweep, attempts: list[int], jobs: int) -> Iterator[dict]:
     """Rows as attempts finish, from `jobs` spawned processes."""
     if jobs <= 1 or len(attempts) <= 1:
@@ -361,12 +366,11 @@ def run_sweep(sweep: Sweep, store, executor: str = "auto", jobs: int | None = No
               address: str | None = None, progress: Callable[[int, int, dict], None] | None = None) -> int:
     """Fly the attempts not yet in `store`, appending each row as it finishes; returns how many were flown.
 
-    executor: "ray", "pool" or "auto" (Ray when importable and --jobs not given, else a pool of `jobs`
-    processes, all cores by default).
+    executor: "ray", "pool" or "auto" (`choose_executor`); a pool has `jobs` processes, all cores by default.
     """
     todo = [a for a in range(1, sweep.attempts + 1) if a not in store.attempts()]
     if executor == "auto":
-        executor = "ray" if (jobs is None and ray_available()) or address else "pool"
+        executor = choose_executor(jobs, address)
     if executor == "ray":
         if not ray_available():
             raise RuntimeError("ray is not installed: pip install -e '.[scale]', or run with --jobs N")

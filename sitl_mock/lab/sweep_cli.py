@@ -66,7 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except OSError as exc:
         return _error(f"{exc.filename}: {exc.strerror or exc}", 1)
     already = len(store.attempts() & set(range(1, spec.attempts + 1)))
-    executor = "pool" if args.jobs else "ray" if args.address or sw.ray_available() else "pool"
+    executor = sw.choose_executor(args.jobs, args.address)
     workers = f"{args.jobs} processes" if args.jobs else (
         f"Ray at {args.address}" if args.address else "Ray on this machine" if executor == "ray"
         else "a process pool on all cores (ray is not installed)")
