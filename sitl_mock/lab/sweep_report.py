@@ -200,11 +200,16 @@ def _plots(rows: list[dict], out_dir: Path, varied: list[str]) -> list[Path]:
     written = []
     numeric = [name for name in varied if next(c.kind for c in CONDITIONS if c.name == name) is float]
     if numeric:
-        fig, axes = plt.subplots(1, len(numeric), figsize=(4.2 * len(numeric), 3.8), squeeze=False)
-        groups = sorted({r["path"] for r in rows}) if "path" in varied else [None]
-        for ax, name in zip(axes[0], numeric):
+        cols = min(3, len(numeric))
+        rows_n = math.ceil(len(numeric) / cols)
+        fig, axes = plt.subplots(rows_n, cols, figsize=(4.5 * cols, 3.4 * rows_n), squeeze=False)
+        for ax in axes.flat[len(numeric):]:
+            ax.set_visible(False)
+        for ax, name in zip(axes.flat, numeric):
             edges = bin_edges([r[name] for r in rows])
             centres = [(a + b) / 2 for a, b in zip(edges, edges[1:])]
+            # The speed per path (where the paths differ most); every other condition over all paths.
+            groups = sorted({r["path"] for r in rows}) if name == "v_mps" and "path" in varied else [None]
             for group in groups:
                 xs, ys, err = [], [], [[], []]
                 for i, x in enumerate(centres):
@@ -215,11 +220,12 @@ def _plots(rows: list[dict], out_dir: Path, varied: list[str]) -> list[Path]:
                         lo, hi = wilson_interval(k, n)
                         xs.append(x)
                         ys.append(k / n)
-                        err[0].append(k / n - lo)
-                        err[1].append(hi - k / n)
+                        err[0].append(max(0.0, k / n - lo))     # rounding: 1.0 - (1 - 1e-17)
+                        err[1].append(max(0.0, hi - k / n))
                 ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=group or "all")
             ax.set(xlabel=name, ylabel="landed on the deck", ylim=(-0.02, 1.02))
-        axes[0][0].legend(fontsize=7)
+            if len(groups) > 1:
+                ax.legend(fontsize=7)
         fig.suptitle("success rate per bin, Wilson 95 % intervals")
         fig.tight_layout()
         written.append(_save(fig, plt, out_dir / "success_rate.png"))
