@@ -16,6 +16,7 @@ from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
 from sitl_mock.wire.runner import DEFAULT_FRAME_PORT, Runner
 from sitl_mock.lab.scenarios import ScenarioError, campaign_base, load_faults, load_scenario
 from sitl_mock.sim.personality import PERSONALITIES
+from sitl_mock.lab.sweep_cli import add_sweep_parser
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -159,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "judged (`sitl-mock attach --help`)")
     attach.set_defaults(func=None)
     add_campaign_parser(commands)
+    add_sweep_parser(commands)
     return parser
 
 

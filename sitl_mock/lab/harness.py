@@ -194,6 +194,7 @@ class AttemptResult:
     surface: str | None                 # where it touched down: deck, ground (None: it did not)
     touchdown_error_m: float | None     # drone centre to deck centre at the touchdown on the deck
     crashed: bool = False
+    touchdown_distance_m: float | None = None   # the same at the touchdown on whatever surface (ground too)
 
 
 class AttemptJudge:
@@ -231,12 +232,13 @@ class AttemptJudge:
     def _judge(self, index: int, attempt, disarm) -> AttemptResult:
         end = attempt.end_t if attempt.end_t is not None else self.world.t
         touchdown = next((td for td in reversed(self.world.touchdowns) if attempt.start_t <= td.t <= end), None)
-        error = float(math.hypot(*touchdown.offset_deck_m)) if touchdown is not None and touchdown.on_deck else None
+        distance = float(math.hypot(*touchdown.offset_deck_m)) if touchdown is not None else None
+        error = distance if touchdown is not None and touchdown.on_deck else None
         success = (attempt.outcome == "touchdown" and touchdown is not None and touchdown.on_deck
                    and not touchdown.crashed and disarm is not None and disarm[1] == "deck")
         return AttemptResult(index, attempt.start_t, attempt.end_t, attempt.outcome, success,
                              touchdown.surface if touchdown else None, error,
-                             touchdown.crashed if touchdown else False)
+                             touchdown.crashed if touchdown else False, distance)
 
 
 # -- the result ---------------------------------------------------------------------------
