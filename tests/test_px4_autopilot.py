@@ -165,3 +165,17 @@ def test_disarm_in_the_air_is_denied_and_a_disarmed_vehicle_accepts_it():
     ap = offboard_airborne(make())
     assert ap.command(Disarm()) == MavResult.DENIED and ap.armed
     assert make().command(Disarm()) == MavResult.ACCEPTED
+
+
+def test_the_px4_personality_follows_velocity_steps_as_the_recorded_px4_sih_did():
+    """data/px4_offboard_velocity_response.csv replayed: the fitted response (`velocity_response --fit-px4`:
+    RMS 0.154 m/s) against ArduCopter's old lag (tau 0.35 s, reaching the setpoint)."""
+    from pathlib import Path
+
+    from sitl_mock.lab.velocity_response import RECORDINGS, read, rms_error
+    from sitl_mock.sim.vehicle import FirstOrderConfig
+
+    rows = read(Path(__file__).resolve().parents[1] / "data" / RECORDINGS["px4"])
+    fitted = rms_error("px4", rows)
+    assert fitted < 0.2
+    assert fitted < 0.8 * rms_error("px4", rows, FirstOrderConfig(tau_s=0.35, gain=1.0))

@@ -19,6 +19,7 @@ return and the landing descent. Not modelled: missions, RC, the EVENT messages' 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -29,10 +30,15 @@ from pymavlink import mavutil
 from sitl_mock.sim.autopilot import (Autopilot, AutopilotConfig, Land, LandedState, MavResult, PositionTarget, Request,
                                      _Guided)
 from sitl_mock.sim.frames import wrap_pi
-from sitl_mock.sim.vehicle import VehicleCommand
+from sitl_mock.sim.vehicle import FirstOrderConfig, Multicopter, VehicleCommand
 from sitl_mock.sim.world import World
 
 MAV_AUTOPILOT_PX4 = 12
+# PX4's OFFBOARD velocity control as the real SIH flew it (data/px4_offboard_velocity_response.csv): a first-order
+# lag that settles short of the setpoint (a 1 m/s step: 63 % in 0.94 s, 0.87 m/s after 6 s). Fitted with
+# `python -m sitl_mock.lab.velocity_response --fit-px4`; PX4's own horizontal limit is MPC_XY_VEL_MAX, 12 m/s.
+PX4_VELOCITY_RESPONSE = FirstOrderConfig(tau_s=1.0, gain=0.88)
+PX4_VMAX_XY_MPS = 12.0
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -91,8 +97,13 @@ class Px4Autopilot(Autopilot):
 
     autopilot_id = MAV_AUTOPILOT_PX4
 
-    def __init__(self, world: World, config: Px4Config | None = None):
+    def __init__(self, world: World, config: Px4Config | None = None,
+                 response: FirstOrderConfig = PX4_VELOCITY_RESPONSE):
         super().__init__(world, config or Px4Config())
+        # The world's vehicle is ArduCopter's control; PX4 flies its own response, within the scenario's limit.
+        vehicle = dataclasses.replace(world.config.vehicle, model="first_order", first_order=response,
+                                      vmax_xy_mps=world.config.vehicle.vmax_xy_mps or PX4_VMAX_XY_MPS)
+        world.vehicle = Multicopter(vehicle, world.vehicle.state)
         self.mode = Px4Mode.AUTO_LOITER
         self.home_local = self.p_est()           # PX4 sets home at boot, and again where it arms
         self._hold_p = self.p_est()

@@ -92,8 +92,11 @@ class FirstOrderConfig:
     tilt_max_rad: float = math.radians(20.0)
     attitude_tau_s: float = 0.08     # attitude follows the demanded tilt with this lag
     drag_per_s: float = 0.3          # how strongly wind pushes the airframe (1/s)
+    gain: float = 1.0                # the share of a horizontal setpoint the loop settles at (PX4 SIH: 0.87)
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.gain <= 1.0:
+            raise ValueError(f"gain must be in (0, 1], got {self.gain}")
         for name in ("tau_s", "vertical_tau_s", "accel_max_mps2", "tilt_max_rad", "attitude_tau_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -303,7 +306,7 @@ class _FirstOrderControl:
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray) -> tuple[np.ndarray, tuple]:
         c = self.c
         a = np.zeros(3)
-        a[:2] = (v_sp[:2] - s.v_world[:2]) / c.tau_s
+        a[:2] = (c.gain * v_sp[:2] - s.v_world[:2]) / c.tau_s
         a[2] = (v_sp[2] - s.v_world[2]) / c.vertical_tau_s
         a_xy = math.hypot(a[0], a[1])
         a_lim = min(c.accel_max_mps2, GRAVITY_MPS2 * math.tan(c.tilt_max_rad))
