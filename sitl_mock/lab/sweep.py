@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import importlib.util
 import json
 import math
 import multiprocessing
@@ -318,12 +319,13 @@ def run_attempt(task: tuple[Sweep, int]) -> dict:
 
 
 # -- running many -----------------------------------------------------------------------------------
+def installed(module: str) -> bool:
+    """Whether an optional package (the `.[scale]` extra: ray, pyarrow) can be imported, without importing it."""
+    return importlib.util.find_spec(module) is not None
+
+
 def ray_available() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return installed("ray")
 
 
 def choose_executor(jobs: int | None, address: str | None) -> str:

@@ -16,7 +16,7 @@ import os
 import time
 from pathlib import Path
 
-from sitl_mock.lab.sweep import CONDITIONS, SweepError
+from sitl_mock.lab.sweep import CONDITIONS, SweepError, installed
 
 # (name, type) of every column, in file order; None is a missing value (no touchdown, say).
 COLUMNS: tuple[tuple[str, type], ...] = (
@@ -32,11 +32,7 @@ FORMATS = (".parquet", ".csv")
 
 
 def pyarrow_available() -> bool:
-    try:
-        import pyarrow  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return installed("pyarrow")
 
 
 def default_results_path(sweep_source: str) -> Path:
