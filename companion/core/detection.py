@@ -236,7 +236,7 @@ class PlatformDetector:
     def red_fraction(self, bgr_frame: np.ndarray) -> float:
         """The share of the frame in the deck's colour (0..1), on a quarter-size copy: a view that is mostly
         deck is a deck too close to be detected, not a lost one."""
-        if not _is_bgr8(bgr_frame):
+        if not is_bgr8(bgr_frame):
             return 0.0
         red = self.red_mask(cv2.resize(bgr_frame, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
         return float(cv2.countNonZero(red)) / red.size
@@ -248,16 +248,13 @@ class PlatformDetector:
         search_box (u0, v0, u1, v1): where the deck is expected (around the last detection); searched first,
         and the whole frame only if the deck is not found whole inside it. The whole frame is searched on a
         half-size mask first, and only the blobs it finds at full resolution."""
-        if not _is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
+        if not is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
             return None
-        height, width = bgr_frame.shape[:2]
-        if search_box is not None:
-            u0, v0 = max(int(search_box[0]), 0), max(int(search_box[1]), 0)
-            u1, v1 = min(int(search_box[2]), width), min(int(search_box[3]), height)
-            if u1 - u0 > 8 and v1 - v0 > 8 and (u1 - u0) * (v1 - v0) < _ROI_WORTH_SHARE * width * height:
-                found = self._search(bgr_frame, (u0, v0, u1, v1), expected_area_px)
-                if found is not None:
-                    return found
+        box = worthwhile_box(search_box, bgr_frame.shape[1], bgr_frame.shape[0], min_side_px=8)
+        if box is not None:
+            found = self._search(bgr_frame, box, expected_area_px)
+            if found is not None:
+                return found
         return self._acquire(bgr_frame, expected_area_px)
 
     def red_mask(self, bgr: np.ndarray) -> np.ndarray:
@@ -636,7 +633,27 @@ def _area_agreement(area_px: float, expected_area_px: float | None, c: Detection
 # ---- small helpers ----------------------------------------------------------
 
 
-def _is_bgr8(frame: object) -> bool:
+def box_around(detection: Detection, grow: float, margin_px: float = 0.0) -> tuple[float, float, float, float]:
+    """The detection's corners' bounding box (u0, v0, u1, v1) grown by grow of its size, and at least margin_px."""
+    us, vs = zip(*detection.corners_px)
+    u0, v0, u1, v1 = min(us), min(vs), max(us), max(vs)
+    g = max(grow * max(u1 - u0, v1 - v0), margin_px)
+    return u0 - g, v0 - g, u1 + g, v1 + g
+
+
+def worthwhile_box(box, width: int, height: int, min_side_px: int) -> tuple[int, int, int, int] | None:
+    """A search box clamped to the image, or None when there is none, it is too small, or it is so large that
+    searching it first costs more than it saves (over _ROI_WORTH_SHARE of the frame)."""
+    if box is None:
+        return None
+    u0, v0 = max(int(box[0]), 0), max(int(box[1]), 0)
+    u1, v1 = min(int(box[2]), width), min(int(box[3]), height)
+    if u1 - u0 > min_side_px and v1 - v0 > min_side_px and (u1 - u0) * (v1 - v0) < _ROI_WORTH_SHARE * width * height:
+        return u0, v0, u1, v1
+    return None
+
+
+def is_bgr8(frame: object) -> bool:
     return (
         isinstance(frame, np.ndarray)
         and frame.dtype == np.uint8

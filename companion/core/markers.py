@@ -34,11 +34,11 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from companion.core.detection import Detection, PlatformDetector, order_clockwise, polygon_area
+from companion.core.detection import (Detection, PlatformDetector, box_around, is_bgr8, order_clockwise, polygon_area,
+                                      worthwhile_box)
 from companion.core.geometry import CameraModel
 
 DICTIONARIES = {"apriltag_36h11": cv2.aruco.DICT_APRILTAG_36h11}
-_BIG_ROI_SHARE = 0.6       # a search box larger than this share of the frame: search the whole frame
 
 
 @dataclass(frozen=True)
@@ -103,18 +103,15 @@ class MarkerDetector:
     def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None,
                search_box: tuple[int, int, int, int] | None = None) -> Detection | None:
         """The deck from the tags in search_box (u0, v0, u1, v1) if it holds one, else in the whole frame."""
-        if not (isinstance(bgr_frame, np.ndarray) and bgr_frame.dtype == np.uint8 and bgr_frame.ndim == 3
-                and bgr_frame.shape[2] == 3 and min(bgr_frame.shape[:2]) > 8):
+        if not is_bgr8(bgr_frame):
             return None
         gray = cv2.cvtColor(bgr_frame, cv2.COLOR_BGR2GRAY)
-        height, width = gray.shape
-        if search_box is not None:
-            u0, v0 = max(int(search_box[0]), 0), max(int(search_box[1]), 0)
-            u1, v1 = min(int(search_box[2]), width), min(int(search_box[3]), height)
-            if u1 - u0 > 16 and v1 - v0 > 16 and (u1 - u0) * (v1 - v0) < _BIG_ROI_SHARE * width * height:
-                found = self._from_tags(gray[v0:v1, u0:u1], (u0, v0))
-                if found is not None:
-                    return found
+        box = worthwhile_box(search_box, gray.shape[1], gray.shape[0], min_side_px=16)
+        if box is not None:
+            u0, v0, u1, v1 = box
+            found = self._from_tags(gray[v0:v1, u0:u1], (u0, v0))
+            if found is not None:
+                return found
         return self._from_tags(gray, (0, 0))
 
     def _from_tags(self, gray: np.ndarray, origin: tuple[int, int]) -> Detection | None:
@@ -149,13 +146,6 @@ class MarkerDetector:
             deck_cam_m=(float(t[0]), float(t[1]), float(t[2])),
         )
 
-    def search_box(self, detection: Detection, width: int, height: int) -> tuple[int, int, int, int]:
-        us, vs = zip(*detection.corners_px)
-        grow = self.config.roi_grow * max(max(us) - min(us), max(vs) - min(vs))
-        return (max(int(min(us) - grow), 0), max(int(min(vs) - grow), 0),
-                min(int(max(us) + grow) + 1, width), min(int(max(vs) + grow) + 1, height))
-
-
 class FusedDetector:
     """Colour and tags together: the colour blob where a tag confirms it (its sub-pixel centre, with the tags'
     height and heading), the tags alone where the blob is clipped or missing, nothing without a tag."""
@@ -168,8 +158,7 @@ class FusedDetector:
         tags = self.marker.detect(bgr_frame, search_box=search_box)
         if tags is None:
             return None
-        height, width = bgr_frame.shape[:2]
-        blob = self.colour.detect(bgr_frame, expected_area_px, self.marker.search_box(tags, width, height))
+        blob = self.colour.detect(bgr_frame, expected_area_px, box_around(tags, self.marker.config.roi_grow))
         if blob is None or blob.clipped:
             return tags
         side_px = math.sqrt(max(tags.area_px, 1.0))

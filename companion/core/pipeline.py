@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.control import HeightAdaptivePI
-from companion.core.detection import Detection, DetectionConfig, PlatformDetector
+from companion.core.detection import Detection, DetectionConfig, PlatformDetector, box_around
 from companion.core.geometry import Geometry, whole_deck_fits_below_m, world_to_level
 from companion.core.height import HeightEstimate, height_above_deck
 from companion.core.markers import FusedDetector, MarkerDetector
@@ -234,10 +234,7 @@ def _next_search_box(config: DetectionConfig, detection: Detection | None,
     """Around a whole detection, grown by roi_grow of its size; after a miss the last box twice as large
     (the detector searches the whole frame when the box does not help); after a clipped one, none."""
     if detection is not None and not detection.clipped:
-        us, vs = zip(*detection.corners_px)
-        u0, v0, u1, v1 = min(us), min(vs), max(us), max(vs)
-        grow = max(config.roi_grow * max(u1 - u0, v1 - v0), config.roi_margin_px)
-        return u0 - grow, v0 - grow, u1 + grow, v1 + grow
+        return box_around(detection, config.roi_grow, config.roi_margin_px)
     if detection is None and box is not None:
         cu, cv, hu, hv = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, box[2] - box[0], box[3] - box[1]
         return cu - hu, cv - hv, cu + hu, cv + hv
