@@ -1,8 +1,10 @@
 """Simulator speed figures: `python -m sitl_mock.lab.bench` (or `make bench`).
 
 Prints the cost of one world + autopilot step, of one rendered 640x480 frame,
-and how many times faster than real time world + autopilot + renderer run
-together at the camera's 60 Hz, on one core of this machine. Timings are
+how many times faster than real time world + autopilot + renderer run
+together at the camera's 60 Hz, on one core of this machine, and the whole
+lockstep loop's real-time factor with its time per frame by part
+(`sitl_mock.lab.bench_lockstep`). Timings are
 wall-clock and so depend on what else the machine is doing: report the
 median of a few runs and name the machine.
 """
@@ -21,6 +23,7 @@ from companion.core.mission import State
 from companion.core.pipeline import Observation, Pipeline, Telemetry
 from sitl_mock.sim.autopilot import Arm, Autopilot, Frame, Mode, PositionTarget, SetMode, Takeoff
 from sitl_mock.lab.bench_camera import bench_render
+from sitl_mock.lab.bench_lockstep import bench_lockstep, report
 from sitl_mock.sim.camera import DownwardCamera
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.world import World
@@ -96,6 +99,7 @@ def bench_pipeline_step(config_name: str = "default", n_frames: int = 300) -> di
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per figure (default 30)")
+    parser.add_argument("--cycles", type=int, default=3, help="attempts of the lockstep flight (default 3)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)   # the figures are for one core
     print(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
@@ -111,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     ratio = bench_realtime_ratio(args.seconds)
     print(f"world + autopilot + renderer at 60 Hz: {ratio['x_realtime']:.1f}x real time "
           f"({ratio['sim_s']:.0f} s simulated in {ratio['wall_s']:.2f} s)")
+    print("\n".join(report(bench_lockstep(args.cycles))))
     return 0
 
 
