@@ -160,3 +160,38 @@ def test_closed_loop_with_a_real_rangefinder_minimum_lands_and_never_climbs_off_
     result = flight.result()
     assert result.successful_landings == 2 and result.relocalizations == 0
     assert contacts == 2 and all(td.on_deck for td in flight.world.touchdowns)
+
+
+def _deck_in_image(camera: CameraModel, size_m: float, yaw: float, offset: tuple[float, float], roll: float,
+                   pitch: float, h: float) -> bool:
+    """Project the deck's corners one by one (the definition whole_deck_fits_below_m solves in closed form)."""
+    from companion.core.geometry import rot_level_body
+
+    R_lb, K = rot_level_body(roll, pitch), camera.matrix()
+    c, s = math.cos(yaw), math.sin(yaw)
+    for x, y in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+        corner = np.array([offset[0] + (c * x - s * y) * size_m / 2, offset[1] + (s * x + c * y) * size_m / 2, h])
+        p = camera.rotation_body_cam().T @ (R_lb.T @ corner - np.asarray(camera.mount_body_m))
+        if p[2] <= 0:
+            return False
+        u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+        if not (0 <= u <= camera.width - 1 and 0 <= v <= camera.height - 1):
+            return False
+    return True
+
+
+def test_the_fit_height_is_the_lowest_grid_height_where_every_corner_is_in_the_image():
+    rng = np.random.default_rng(5)
+    step = 20.0 / 2**15                                     # the grid: 20 m halved until finer than 1 mm
+    for _ in range(200):
+        camera = CameraModel(mount_body_m=(rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), 0.0),
+                             hfov_rad=math.radians(rng.uniform(60.0, 120.0)))
+        args = (rng.uniform(0.3, 2.5), rng.uniform(-4, 4), (rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5)),
+                rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4))
+        h = whole_deck_fits_below_m(camera, *args)
+        if math.isinf(h):
+            assert not _deck_in_image(camera, *args, 20.0)
+            continue
+        assert h / step == pytest.approx(round(h / step), abs=1e-9)
+        assert _deck_in_image(camera, *args, h) and _deck_in_image(camera, *args, 20.0)
+        assert h == step or not _deck_in_image(camera, *args, h - step)

@@ -109,3 +109,13 @@ def test_the_acceleration_model_needs_the_white_noise_process_model():
         PredictionConfig(motion_model="constant_acceleration", q_model="constant")
     with pytest.raises(ValueError, match="motion_model"):
         PredictionConfig(motion_model="turning")
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_the_process_noise_is_filterpys_discrete_white_noise_model(order):
+    from filterpy.common import Q_discrete_white_noise
+
+    from companion.core.prediction import white_noise_Q
+
+    for dt in (1e-3, 1 / 60, 0.1, 0.37, 2.0):
+        assert np.array_equal(white_noise_Q(order, dt, 0.5), Q_discrete_white_noise(dim=order, dt=dt, var=0.5))

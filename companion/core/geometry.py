@@ -154,26 +154,31 @@ def whole_deck_fits_below_m(camera: CameraModel, deck_size_m: float, yaw_rel_rad
     3.3.1's "while the whole platform is in view"): the deck turned by yaw_rel_rad from the UAV's heading,
     its centre offset_level_m (forward, right) from the UAV's, the UAV at roll and pitch. From the
     intrinsics, the mounting (its offset moves the deck off the image centre) and the deck's size; lens
-    distortion is left out. inf if it does not fit even at h_max_m."""
+    distortion is left out. inf if it does not fit even at h_max_m; otherwise rounded up to a grid of
+    h_max_m / 2^n, the first such step finer than 1 mm."""
     K = camera.matrix()
-    R_cam_level = camera.rotation_body_cam().T @ rot_level_body(roll, pitch).T
-    mount_level = rot_level_body(roll, pitch) @ np.asarray(camera.mount_body_m, dtype=float)
+    R_level_body = rot_level_body(roll, pitch)
+    R_cam_level = camera.rotation_body_cam().T @ R_level_body.T
+    mount_level = R_level_body @ np.asarray(camera.mount_body_m, dtype=float)
     c, s, half = math.cos(yaw_rel_rad), math.sin(yaw_rel_rad), deck_size_m / 2.0
     corners = np.array([[offset_level_m[0] + c * x - s * y, offset_level_m[1] + s * x + c * y, 0.0]
                         for x, y in ((half, half), (half, -half), (-half, -half), (-half, half))]) - mount_level
-
-    def fits(h: float) -> bool:
-        p = (corners + np.array([0.0, 0.0, h])) @ R_cam_level.T
-        if np.any(p[:, 2] <= 0):
-            return False
-        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
-        v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
-        return bool(np.all((u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)))
-
-    if not fits(h_max_m):
+    # A corner at height h is p(h) = a + h b in the camera frame (b: the level frame's down axis). In
+    # front of the camera (p_z > 0), each image bound (u >= 0, u <= width - 1, v likewise) is then linear
+    # in h: the rows of `bounds` dotted with p(h) must be >= 0 (the first, p_z, > 0).
+    fx, cx, fy, cy = K[0, 0], K[0, 2], K[1, 1], K[1, 2]
+    bounds = np.array([[0.0, 0.0, 1.0], [fx, 0.0, cx], [-fx, 0.0, camera.width - 1 - cx],
+                       [0.0, fy, cy], [0.0, -fy, camera.height - 1 - cy]])
+    alpha = corners @ R_cam_level.T @ bounds.T            # per corner and bound, at h = 0
+    beta = bounds @ R_cam_level[:, 2]                     # the change per metre of height
+    at_max = alpha + h_max_m * beta
+    if np.any(at_max[:, 0] <= 0.0) or np.any(at_max[:, 1:] < 0.0):
         return math.inf
-    lo, hi = 0.0, h_max_m
-    while hi - lo > 1e-3:                     # bisection: fits() is monotonic in h for a downward camera
-        mid = (lo + hi) / 2.0
-        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
-    return hi
+    # For a downward camera a bound that tightens with height (beta < 0) holds below h_max_m since it
+    # holds there; those that loosen set the lowest height, the largest of their -alpha / beta.
+    rising = beta > 0.0
+    h_low = float(np.max(-alpha[:, rising] / beta[rising])) if rising.any() else 0.0
+    step = h_max_m
+    while step > 1e-3:
+        step /= 2.0
+    return max(1, math.ceil(h_low / step)) * step

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 Q_MODELS = ("constant", "white_noise")
@@ -68,8 +67,34 @@ class PlatformEstimate:
 
 def _F(dt: float, order: int = 2) -> np.ndarray:
     """Transition over dt of the state [x, y, vx, vy(, ax, ay)]: order 2 (constant velocity) or 3."""
-    per_axis = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])[:order, :order]
-    return np.kron(per_axis, np.eye(2))
+    per_axis = ((1.0, dt, 0.5 * dt * dt), (0.0, 1.0, dt), (0.0, 0.0, 1.0))
+    return _per_axis_to_state([row[:order] for row in per_axis[:order]])
+
+
+def _per_axis_to_state(per_axis) -> np.ndarray:
+    """The order x order matrix of one axis [p, v(, a)] for both axes of the interleaved state
+    [x, y, vx, vy, ...] (np.kron(per_axis, np.eye(2)), built directly: this runs at the frame rate)."""
+    m = np.asarray(per_axis, dtype=float)
+    out = np.zeros((2 * len(m), 2 * len(m)))
+    out[0::2, 0::2] = m
+    out[1::2, 1::2] = m
+    return out
+
+
+def white_noise_Q(order: int, dt: float, var: float) -> np.ndarray:
+    """One axis's process noise of the discrete white-noise model over dt (Bar-Shalom, Estimation with
+    Applications to Tracking and Navigation, 2001, p. 274; filterpy's Q_discrete_white_noise): piecewise
+    constant white acceleration (order 2, [p, v]) or jerk (order 3, [p, v, a]) of variance var."""
+    if order == 2:
+        q = [[.25 * dt**4, .5 * dt**3],
+             [.5 * dt**3, dt**2]]
+    elif order == 3:
+        q = [[.25 * dt**4, .5 * dt**3, .5 * dt**2],
+             [.5 * dt**3, dt**2, dt],
+             [.5 * dt**2, dt, 1.0]]
+    else:
+        raise ValueError(f"order must be 2 or 3, got {order}")
+    return np.array(q) * var
 
 
 class PlatformPredictor:
@@ -90,7 +115,7 @@ class PlatformPredictor:
         if c.q_model == "constant":
             return c.q * np.eye(2 * self._order)
         # Per axis [pos, vel(, acc)], interleaved over the axes as the state is: x, y, vx, vy, ...
-        return np.kron(Q_discrete_white_noise(dim=self._order, dt=dt, var=c.q), np.eye(2))
+        return _per_axis_to_state(white_noise_Q(self._order, dt, c.q))
 
     def update(self, t: float, p_world_xy: tuple[float, float]) -> bool:
         """Fuse one measurement of the platform's (north, east); False if it was gated out."""
