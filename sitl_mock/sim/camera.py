@@ -251,24 +251,29 @@ def _motion_blur_kernel(length_px: float, angle_deg: float) -> np.ndarray:
     return k / k.sum()
 
 
-def _inset_convex(uv: np.ndarray, inset_px: float) -> np.ndarray:
-    """Move every edge of a convex image polygon inwards by inset_px (polygons too thin for it are kept as they are)."""
-    nxt = np.concatenate((uv[1:], uv[:1]))
-    keep = np.hypot(*(nxt - uv).T) > 1e-6  # clipping can repeat a vertex
-    if not keep.all():
-        uv = uv[keep]
-        nxt = np.concatenate((uv[1:], uv[:1]))
-    if len(uv) < 3:
-        return uv
-    edge = nxt - uv
-    length = np.hypot(edge[:, 0], edge[:, 1])
-    twice_area = float(np.sum(uv[:, 0] * nxt[:, 1] - nxt[:, 0] * uv[:, 1]))
-    if abs(twice_area) < 4.0 * inset_px * length.sum():  # narrower than ~4 insets: would collapse
-        return uv
-    inward = math.copysign(1.0, twice_area) * np.column_stack((-edge[:, 1], edge[:, 0])) / length[:, None]
-    before = np.concatenate((inward[-1:], inward[:-1]))
-    # Miter offset: the vertex moves to where both neighbouring edges, shifted, meet.
-    return uv + inset_px * (before + inward) / (1.0 + np.sum(before * inward, axis=1))[:, None]
+def _inset_convex(uv, inset_px: float) -> list[tuple[float, float]]:
+    """Move every edge of a convex image polygon (rows of u, v) inwards by inset_px (polygons too thin for it are
+    kept as they are). In plain floats: with 3 to 9 vertices, numpy's cost per call would dominate a frame's."""
+    pts = [(float(u), float(v)) for u, v in uv]
+    # Clipping can repeat a vertex: drop those followed by (almost) the same one.
+    pts = [p for p, q in zip(pts, pts[1:] + pts[:1]) if math.hypot(q[0] - p[0], q[1] - p[1]) > 1e-6]
+    n = len(pts)
+    if n < 3:
+        return pts
+    nxt = pts[1:] + pts[:1]
+    edges = [(q[0] - p[0], q[1] - p[1]) for p, q in zip(pts, nxt)]
+    lengths = [math.hypot(ex, ey) for ex, ey in edges]
+    twice_area = math.fsum(p[0] * q[1] - q[0] * p[1] for p, q in zip(pts, nxt))
+    if abs(twice_area) < 4.0 * inset_px * sum(lengths):  # narrower than ~4 insets: would collapse
+        return pts
+    sign = math.copysign(1.0, twice_area)
+    inward = [(sign * -ey / length, sign * ex / length) for (ex, ey), length in zip(edges, lengths)]
+    out = []
+    for (u, v), (bx, by), (ix, iy) in zip(pts, inward[-1:] + inward[:-1], inward):
+        # Miter offset: the vertex moves to where both neighbouring edges, shifted, meet.
+        miter = 1.0 + (bx * ix + by * iy)
+        out.append((u + inset_px * (bx + ix) / miter, v + inset_px * (by + iy) / miter))
+    return out
 
 
 # --------------------------------------------------------------------------
@@ -295,6 +300,13 @@ class DownwardCamera:
         self._frustum = self._frustum_planes()
         self._distort_maps = self._distortion_maps() if config.distortion else None
         self._panel = _marker_panel(platform) if platform.markers else None
+        self._panel_bgr = cv2.cvtColor(self._panel[0], cv2.COLOR_GRAY2BGR) if self._panel is not None else None
+        # Per-frame constants: the ray of pixel (u, v, 1) in the camera frame is K^-1 (u, v, 1), the
+        # image's corner pixels (homogeneous), and the image grown by the clip margin (for the sky).
+        self._K_inv = np.linalg.inv(self._K)
+        w, h, m = config.width, config.height, _CLIP_MARGIN_PX
+        self._corner_pixels = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
+        self._margin_rect = np.array([[-m, -m], [w - 1 + m, -m], [w - 1 + m, h - 1 + m], [-m, h - 1 + m]])
 
     @property
     def ground_texture_bgr(self) -> np.ndarray:
@@ -376,7 +388,7 @@ class DownwardCamera:
         # Pick the mip level whose texel is closest to the footprint of an image
         # pixel at nadir, so the warp neither aliases at altitude nor blurs low down.
         texel_per_px = height_agl_m / (c.focal_px * c.texture_m_per_px)
-        level = int(np.clip(round(math.log2(max(texel_per_px, 1e-9))), 0, _MIP_LEVELS - 1))
+        level = min(max(round(math.log2(max(texel_per_px, 1e-9))), 0), _MIP_LEVELS - 1)
         texture = self._mips[level]
         # Shift the ground by whole tile periods so the camera's nadir lies in the
         # central tile of the 2 x 2 layout: a view then stays inside the texture,
@@ -408,9 +420,7 @@ class DownwardCamera:
         With every corner ray hitting the ground, the image maps to a convex quad,
         so checking its corners suffices; the 1-texel margin is for bilinear taps.
         """
-        c = self.config
-        corners = np.array([[0, 0, 1], [c.width - 1, 0, 1], [c.width - 1, c.height - 1, 1], [0, c.height - 1, 1]], float)
-        t = corners @ texel_from_img.T
+        t = self._corner_pixels @ texel_from_img.T
         if np.any(t[:, 2] <= 0.0):
             return False
         xy = t[:, :2] / t[:, 2:3]
@@ -418,12 +428,11 @@ class DownwardCamera:
 
     def _draw_sky(self, frame: np.ndarray, R_world_cam: np.ndarray) -> None:
         """Paint pixels whose ray does not go down (the warp maps them to ground behind the camera)."""
-        c = self.config
         # World-down component of the ray through (u, v): R_wc[2] . K^-1 (u, v, 1) = l . (u, v, 1).
-        l = np.linalg.inv(self._K).T @ R_world_cam[2]
-        m = _CLIP_MARGIN_PX
-        x0, y0, x1, y1 = -m, -m, c.width - 1 + m, c.height - 1 + m
-        rect = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+        l = self._K_inv.T @ R_world_cam[2]
+        rect = self._margin_rect
+        if np.all(rect @ l[:2] + l[2] > 0.0):
+            return                                   # every corner's ray goes down: no sky in the view
         sky = _clip_convex(rect, -l)
         if len(sky) >= 3:
             self._fill_image_polygon(frame, sky, _SKY_BGR)
@@ -432,14 +441,14 @@ class DownwardCamera:
         top = pose.corners_world(self.platform.size_m)
         bottom = top.copy()
         bottom[:, 2] = 0.0
-        centre = pose.p_world_top
         side_bgr = _shade(self.platform.color_bgr, _SIDE_SHADE)
+        cam_n, cam_e = float(p_world_cam[0]), float(p_world_cam[1])
+        corners_ne = top[:, :2].tolist()
         # Faces of a convex box seen from outside never overlap, so draw order among them is irrelevant.
         for i in range(4):
             j = (i + 1) % 4
-            mid = 0.5 * (top[i] + top[j])
-            outward = mid[:2] - centre[:2]
-            if outward @ (p_world_cam[:2] - mid[:2]) > 0.0:
+            mid_n, mid_e = 0.5 * (corners_ne[i][0] + corners_ne[j][0]), 0.5 * (corners_ne[i][1] + corners_ne[j][1])
+            if (mid_n - pose.north) * (cam_n - mid_n) + (mid_e - pose.east) * (cam_e - mid_e) > 0.0:   # faces us
                 self._fill_world_polygon(frame, np.array([top[i], top[j], bottom[j], bottom[i]]), side_bgr, p_world_cam, R_world_cam)
         if p_world_cam[2] < -pose.height_m:
             if self.platform.border_m > 0.0:
@@ -473,7 +482,7 @@ class DownwardCamera:
             return
         shift = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]])
         region = np.ascontiguousarray(frame[v0:v1, u0:u1])
-        cv2.warpPerspective(cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR), shift @ H, (u1 - u0, v1 - v0), dst=region,
+        cv2.warpPerspective(self._panel_bgr, shift @ H, (u1 - u0, v1 - v0), dst=region,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
         frame[v0:v1, u0:u1] = region
 
@@ -486,15 +495,16 @@ class DownwardCamera:
         if len(poly_cam) < 3:
             return
         uvw = poly_cam @ self._K.T
-        self._fill_image_polygon(frame, uvw[:, :2] / uvw[:, 2:3], color_bgr)
+        self._fill_image_polygon(frame, (uvw[:, :2] / uvw[:, 2:3]).tolist(), color_bgr)
 
     @staticmethod
-    def _fill_image_polygon(frame: np.ndarray, uv: np.ndarray, color_bgr) -> None:
+    def _fill_image_polygon(frame: np.ndarray, uv, color_bgr) -> None:
         # OpenCV's anti-aliased fill draws a 1-px AA line centred on each edge on top of
         # the filled interior, which grows the shape by ~0.65 px per edge; inset to
         # cancel that, or a 54 px deck seen from 5 m would look 2.5 % too close.
-        uv = _inset_convex(uv, _AA_FILL_GROWTH_PX)
-        pts = np.round(uv * (1 << _SUBPIXEL_SHIFT)).astype(np.int32)
+        scale = 1 << _SUBPIXEL_SHIFT
+        pts = np.array([(round(u * scale), round(v * scale)) for u, v in _inset_convex(uv, _AA_FILL_GROWTH_PX)],
+                       np.int32).reshape(-1, 2)
         cv2.fillConvexPoly(frame, pts, color_bgr, lineType=cv2.LINE_AA, shift=_SUBPIXEL_SHIFT)
 
     # ---- sensor ---------------------------------------------------------
