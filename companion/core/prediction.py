@@ -106,6 +106,8 @@ class PlatformPredictor:
         self.t_last: float | None = None
         self.rejected = 0
         self._order = 3 if config.motion_model == "constant_acceleration" else 2
+        steps = int(round(config.path_time_s / config.time_step_s))
+        self._path_F = tuple(_F(k * config.time_step_s, self._order) for k in range(steps + 1))
 
     def reset(self) -> None:
         self.kf, self.t_last = None, None
@@ -154,7 +156,6 @@ class PlatformPredictor:
             return None
         c = self.config
         x = _F(max(t - self.t_last, 0.0), self._order) @ self.kf.x
-        steps = int(round(c.path_time_s / c.time_step_s))
-        path = tuple(tuple(float(v) for v in (_F(k * c.time_step_s, self._order) @ x)[:2]) for k in range(steps + 1))
+        path = tuple((float(p[0]), float(p[1])) for p in (F @ x for F in self._path_F))
         a = (float(x[4]), float(x[5])) if self._order == 3 else (0.0, 0.0)
         return PlatformEstimate(t, (float(x[0]), float(x[1])), (float(x[2]), float(x[3])), path, path[c.target_index], a)

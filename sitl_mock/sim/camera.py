@@ -300,6 +300,7 @@ class DownwardCamera:
         self._frustum = self._frustum_planes()
         self._distort_maps = self._distortion_maps() if config.distortion else None
         self._panel = _marker_panel(platform) if platform.markers else None
+        self._distractor_world = config.distractor.corners_world() if config.distractor is not None else None
         self._panel_bgr = cv2.cvtColor(self._panel[0], cv2.COLOR_GRAY2BGR) if self._panel is not None else None
         # Per-frame constants: the ray of pixel (u, v, 1) in the camera frame is K^-1 (u, v, 1), the
         # image's corner pixels (homogeneous), and the image grown by the clip margin (for the sky).
@@ -377,8 +378,7 @@ class DownwardCamera:
         else:
             self._draw_ground(frame, p_world_cam, R_world_cam)
             if c.distractor is not None:
-                d = c.distractor
-                self._fill_world_polygon(frame, d.corners_world(), d.color_bgr, p_world_cam, R_world_cam)
+                self._fill_world_polygon(frame, self._distractor_world, c.distractor.color_bgr, p_world_cam, R_world_cam)
             self._draw_box(frame, p_world_cam, R_world_cam, platform_pose)
         return self._apply_sensor(frame)
 
