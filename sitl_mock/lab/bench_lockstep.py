@@ -64,14 +64,18 @@ def _timed(totals: dict[str, float], name: str, fn):
     return wrapper
 
 
-def bench_lockstep(cycles: int = 3, seed: int = 1, controller: str = "default") -> LockstepBench:
-    """One lifelong flight of `cycles` attempts, timed by part (OpenCV pinned to one thread, then restored)."""
+def bench_lockstep(cycles: int = 3, seed: int = 1, controller: str = "default",
+                   max_sim_s: float | None = None) -> LockstepBench:
+    """One lifelong flight of `cycles` attempts (cut at max_sim_s if given), timed by part (OpenCV pinned to one
+    thread, then restored)."""
     job = campaign_jobs(CampaignSettings(scenario="lifelong", cycles=cycles, seed=seed, controller=controller),
                         campaign_base(None))[0]
     threads_before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        flight = LockstepFlight(job.scenario, job.config, job.cycles, job.seed, job.max_sim_s, autopilot=job.autopilot)
+        flight = LockstepFlight(job.scenario, job.config, job.cycles, job.seed,
+                                job.max_sim_s if max_sim_s is None else min(max_sim_s, job.max_sim_s),
+                                autopilot=job.autopilot)
         totals = dict.fromkeys(("render", "detection", "supervisor", "physics"), 0.0)
         pipeline = flight.supervisor.pipeline
         flight.feed.camera.render = _timed(totals, "render", flight.feed.camera.render)
