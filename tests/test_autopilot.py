@@ -213,3 +213,45 @@ def test_position_target_in_local_offset_frame():
     run(ap, 10.0)
     d = ap.world.truth.p_world - ap.world.sensors.ekf_origin_world - p0
     assert d[0] == pytest.approx(3.0, abs=0.3) and d[1] == pytest.approx(-2.0, abs=0.3)
+
+
+
+def _ride_turning_deck(ride: str, press_mps: float = 0.6) -> tuple[Autopilot, float]:
+    """Put the UAV 0.3 m above a deck driving a 12 m circle at 1 m/s and command, at 10 Hz, 0.6 m/s down
+    (`press_mps` once on the deck) and horizontally either its own velocity (`own`, which the deck gives it)
+    or none (`still`: a world position)."""
+    ap = airborne(make("circular", v_mps=1.0, w_radps=0.1, drift_std_mps=0.0), alt=1.0)
+    deck, s = ap.world.deck_pose(), ap.world.vehicle.state
+    s.p_world = np.array([deck.north, deck.east, -deck.height_m - 0.3])
+    s.v_world = ap.world.ugv.v_world().copy()
+    ap.world.vehicle.reset()
+    max_lean = 0.0
+    for i in range(int(round(8.0 / DT))):
+        if i % 12 == 0:
+            v = ap.world.truth.v_world[:2] if ride == "own" else (0.0, 0.0)
+            ap.set_position_target(vel(float(v[0]), float(v[1]), press_mps if ap.world.contact else 0.6))
+        ap.step(DT)
+        if ap.landed_state != LandedState.ON_GROUND:
+            max_lean = max(max_lean, ap.world.vehicle.lean_target_rad)
+    assert ap.world.contact == "deck"
+    return ap, math.degrees(max_lean)
+
+
+def test_on_a_moving_deck_a_lean_request_above_15_degrees_keeps_the_landing_from_being_detected():
+    # The deck carries the UAV away from the position target GUIDED integrates from the commanded velocity;
+    # the lean it asks for grows to ANGLE_MAX with the body level, as on the real SITL (ship at 1 m/s: the
+    # desired roll grew from 1 to 30 degrees in 4 s after contact, and LDET's count kept being reset).
+    ap, lean_deg = _ride_turning_deck("still")
+    assert lean_deg > 15.0
+    assert ap.landed_state != LandedState.ON_GROUND
+
+
+def test_on_a_moving_deck_riding_with_its_own_velocity_the_landing_is_detected():
+    ap, lean_deg = _ride_turning_deck("own")
+    assert lean_deg < 15.0
+    assert ap.landed_state == LandedState.ON_GROUND and ap.armed
+
+
+def test_on_the_deck_without_a_descent_demanded_guided_never_detects_the_landing():
+    ap, _ = _ride_turning_deck("own", press_mps=0.0)     # the throttle mix stays high: no land detection
+    assert ap.landed_state != LandedState.ON_GROUND

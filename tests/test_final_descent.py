@@ -160,3 +160,20 @@ def test_closed_loop_with_a_real_rangefinder_minimum_lands_and_never_climbs_off_
     result = flight.result()
     assert result.successful_landings == 2 and result.relocalizations == 0
     assert contacts == 2 and all(td.on_deck for td in flight.world.touchdowns)
+
+
+def test_in_contact_the_uav_rides_with_its_own_velocity_not_the_estimate_of_a_deck_it_cannot_see():
+    pipeline = Pipeline(load_config("default"), State.LANDING)
+    pipeline.mission.m.last_seen_t = 0.0
+    pipeline.mission.m.contact_t = 0.9                      # on the deck since 0.9 s
+    grass = np.zeros((480, 640, 3), np.uint8)
+    grass[:] = (40, 120, 40)
+    yaw = math.radians(30.0)
+    tel = Telemetry(yaw=yaw, p_local=(0.0, 0.0, -0.5), v_local=(0.9, 0.4, 0.0), range_m=0.2, range_age_s=0.0,
+                    range_min_m=0.2, alt_above_home_m=0.0, armed=True, mode=MODE_GUIDED, landed_state=LANDED_IN_AIR)
+    command = pipeline.step(Observation(1.0, tel, grass))
+    assert command.state == State.LANDING and command.v_level is not None
+    fwd, right, down = command.v_level
+    assert (fwd, right) == pytest.approx((0.9 * math.cos(yaw) + 0.4 * math.sin(yaw),
+                                          -0.9 * math.sin(yaw) + 0.4 * math.cos(yaw)))
+    assert down == MissionConfig().touchdown_press_mps

@@ -121,11 +121,30 @@ def test_relocalization_ceiling_holds_and_reports_lost():
 def test_touchdown_on_a_deck_moving_at_constant_speed():
     m = mission(State.LANDING)
     deck = dict(seen=False, range_m=0.01, height_m=0.01, v_uav_world=(0.5, 0.02), v_platform_world=(0.5, 0.0))
-    assert m.step(inputs(1.0, **deck)).state == State.LANDING            # low, but not yet persistently
+    out = m.step(inputs(1.0, **deck))
+    assert out.state == State.LANDING and out.ride                       # low, not yet persistently: riding, no stop
     assert m.step(inputs(1.4, **deck)).state == State.LANDING            # the autopilot's land detector is not done
     out = m.step(inputs(2.0, landed_state=LANDED_ON_GROUND, **deck))
     assert out.state == State.LANDED
     assert [r.kind for r in out.requests] == ["disarm"]                  # at once: stay on the deck
+
+
+def test_contact_without_the_autopilots_landed_state_climbs_off_after_the_confirm_time_and_lands_again():
+    m = mission(State.LANDING, touchdown_confirm_s=5.0)
+    deck = dict(seen=False, range_m=0.01, height_m=0.01, v_uav_world=(0.5, 0.02), v_platform_world=(0.5, 0.0))
+    m.step(inputs(1.0, **deck))
+    out = m.step(inputs(1.4, **deck))                                    # contact from here on
+    assert any(str(e).startswith("contact") for e in out.events)
+    for t in (2.0, 4.0, 6.3):                                            # riding the deck, pressing down
+        out = m.step(inputs(t, **deck))
+        assert out.state == State.LANDING and out.ride and out.vz_mps > 0
+    out = m.step(inputs(6.5, **deck))                                    # 5.1 s after contact, still no ON_GROUND
+    assert out.state == State.TRACKING and out.vz_mps < 0 and out.horizontal and not out.ride
+    assert any("no ON_GROUND 5 s after contact" in str(e) for e in out.events)
+    out = m.step(inputs(8.0, height_m=CONTROL.tracking_height_m, range_m=CONTROL.tracking_height_m))
+    out = m.step(inputs(8.1, signals={Signal.LAND}, height_m=CONTROL.tracking_height_m,
+                        range_m=CONTROL.tracking_height_m))
+    assert out.state == State.LANDING                                    # back at height, it lands again
 
 
 def test_touchdown_refused_when_the_uav_is_not_moving_with_the_platform():

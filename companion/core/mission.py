@@ -35,11 +35,15 @@ its minimum or below `touchdown_range_m` (its mounting height above the
 skids plus a margin), persistently, with the vertical speed near zero and the
 UAV's ground velocity matching the deck's estimated velocity (the deck
 carries it; the ground would stop it); or the autopilot's landed state. From
-contact on nothing climbs: the UAV rides the deck (its estimated velocity,
-horizontally) and presses gently down so that the autopilot's land detector
-(about 1 s on ArduCopter, which refuses a MAVLink disarm before it agrees)
-sees the motors at their lower limit. The touchdown is its ON_GROUND; then
-the mission disarms, never forcing it, and the drone rides the deck.
+contact on nothing climbs: the UAV rides the deck (the velocity it has, which
+is the deck's: asking for any other makes the autopilot lean against the deck)
+and presses gently down so that the autopilot's land detector (about 1 s on
+ArduCopter, which refuses a MAVLink disarm before it agrees) sees the motors
+at their lower limit. The touchdown is its ON_GROUND; then the mission
+disarms, never forcing it, and the drone rides the deck. If the detector has
+not agreed `touchdown_confirm_s` after contact, the UAV climbs off and lands
+again (the attempt counts as aborted) rather than sit on a moving deck with
+its motors running and nobody knowing why.
 """
 from __future__ import annotations
 
@@ -89,12 +93,17 @@ class MissionConfig:
     touchdown_velocity_tol_mps: float = 0.3
     touchdown_vz_max_mps: float = 0.2      # contact: vertical speed (EKF) near zero
     touchdown_press_mps: float = 0.6       # after contact, until ON_GROUND: down, so the land detector triggers
+    touchdown_confirm_s: float = 5.0       # contact without ON_GROUND this long: climb off and land again
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
     final_descent: bool = False            # the final-descent rule below the whole-deck-in-view height
     final_contact_margin_s: float = 1.5    # contact expected within the descent law's time plus this
     final_ground_persist_s: float = 0.1    # the rangefinder on the ground (not the deck) this long: abort
     deck_fill_fraction: float = 0.5        # a view this much deck-coloured counts as seeing the deck
     request_retry_s: float = 1.0           # repeat an autopilot request that has not taken effect
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.touchdown_confirm_s < math.inf:
+            raise ValueError(f"mission.touchdown_confirm_s: must be a positive number, got {self.touchdown_confirm_s!r}")
 
 
 @dataclass(frozen=True)
@@ -180,7 +189,7 @@ class _Memory:
     last_request: dict[type, float] = field(default_factory=dict)
     final_deadline: float | None = None    # in the final descent: contact expected by then
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
-    contact: bool = False                  # LANDING: on the deck, waiting for the autopilot's ON_GROUND
+    contact_t: float | None = None         # LANDING: on the deck since, waiting for the autopilot's ON_GROUND
     on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
 
 
@@ -201,7 +210,7 @@ class Mission:
         self.m.on_ground_since = None
         self.m.high_error_since = None
         self.m.final_deadline = self.m.ground_since = None
-        self.m.contact = False
+        self.m.contact_t = None
 
     def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
         last = self.m.last_request.get(type(request))
@@ -293,13 +302,20 @@ class Mission:
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "abort signal")
                 return self._out(-self.control.climb_mps, True, requests, events)
-            if not m.contact and self._contact(x):
-                m.contact = True
+            if m.contact_t is None and self._contact(x):
+                m.contact_t = x.t
                 events.append(Contact())
-            if m.contact:
+            if m.contact_t is not None:
                 if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND \
                         and not self._land_detector_blind(x):
-                    return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
+                    if x.t - m.contact_t < c.touchdown_confirm_s:
+                        return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
+                    # The land detector has not agreed (on a moving deck something resets its count): rather than
+                    # wait on the deck for ever with the motors running, climb off and land again.
+                    m.ready_to_land = False
+                    self._go(State.TRACKING, events, f"no ON_GROUND {c.touchdown_confirm_s:g} s after contact: "
+                                                     "climbing off to land again")
+                    return self._out(-self.control.climb_mps, True, requests, events)
                 self._go(State.LANDED, events, "touchdown")
                 m.last_request.clear()
                 if self.profile.may_disarm(0.0):
@@ -309,7 +325,9 @@ class Mission:
                 return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
             rng = x.range_m if x.range_m is not None else x.height_m
             vz = landing_vz(self.control, rng) if rng is not None else self.control.descent_high_mps
-            return self._out(vz, not on_deck_range, requests, events)
+            # The rangefinder reads the deck, contact not yet confirmed: ride (a stop would brake against the
+            # deck: on the real SITL the 0.3 s of zero velocity left a 12 degree lean request winding up).
+            return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)
 
         return self._out(None, False, requests, events)
 
@@ -360,8 +378,8 @@ class Mission:
         """In LANDING: whether the final-descent rule applies now (entering it at the entry height); aborts it
         (to RELOCALIZING) on evidence: no contact in time, or the rangefinder reading the ground."""
         c, m = self.config, self.m
-        if not c.final_descent or m.contact:
-            return m.contact
+        if not c.final_descent or m.contact_t is not None:
+            return m.contact_t is not None
         if m.final_deadline is None:
             if x.height_m is None or x.height_m > x.final_entry_m:
                 return False

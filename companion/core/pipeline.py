@@ -170,8 +170,12 @@ class Pipeline:
         if out.vz_mps is not None:
             fwd = right = 0.0
             if out.ride:
-                if v_platform is not None:       # riding the deck: its velocity, in the level frame
-                    fwd, right, _ = world_to_level(np.array([v_platform[0], v_platform[1], 0.0]), tel.yaw)
+                # On the deck: the velocity the deck gives the UAV, in the level frame. Its own velocity is that
+                # (the deck carries it); the estimate goes stale unseen and, on a turning deck, winds ArduCopter's
+                # position target away until it asks for ANGLE_MAX and never detects the landing.
+                v_ride = tel.v_local if tel.v_local is not None else v_platform
+                if v_ride is not None:
+                    fwd, right, _ = world_to_level(np.array([v_ride[0], v_ride[1], 0.0]), tel.yaw)
                     fwd, right = float(fwd), float(right)
             elif error is not None:
                 z = height.height_m if height else c.control.tracking_height_m

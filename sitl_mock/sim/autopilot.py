@@ -66,6 +66,7 @@ IGNORE_ACC = 0b111_000_000
 IGNORE_YAW = 1024
 IGNORE_YAW_RATE = 2048
 
+LAND_CHECK_LARGE_ANGLE_RAD = math.radians(15.0)   # ArduCopter's LAND_CHECK_LARGE_ANGLE_CD (1500)
 FORCE_MAGIC = 21196      # param2 of ARM_DISARM that forces a disarm (ArduPilot forces arming with 2989)
 ARMABLE_MODES = (Mode.STABILIZE, Mode.GUIDED, Mode.LOITER)
 
@@ -311,9 +312,9 @@ class Autopilot:
     def step(self, dt: float) -> None:
         cmd = self._control(dt)
         self.world.step(dt, cmd, self.armed)
-        self._land_detector()
+        self._land_detector(cmd)
 
-    def _land_detector(self) -> None:
+    def _land_detector(self, cmd: VehicleCommand) -> None:
         w = self.world
         if not self.armed:
             self.land_complete = True
@@ -323,8 +324,8 @@ class Autopilot:
             if self.land_complete and self._guided.kind != "takeoff":
                 self.land_complete = False      # bounced or pushed off: flying again
             return
-        if self._contact_since is None:
-            self._contact_since = w.t
+        if self._contact_since is None or (not self.land_complete and self._land_check_fails(cmd)):
+            self._contact_since = w.t           # the detector's count starts again
         if not self.land_complete and w.t - self._contact_since >= self.config.land_detect_s:
             self.land_complete = True
             self._landed_since = w.t
@@ -333,6 +334,14 @@ class Autopilot:
                 self._do_disarm("Disarming motors: landed")
             elif self._guided.kind != "takeoff" and w.t - self._landed_since >= self.config.disarm_delay_s:
                 self._do_disarm("Disarming motors: auto disarm")
+
+    def _land_check_fails(self, cmd: VehicleCommand) -> bool:
+        """What resets ArduCopter's land detector count in GUIDED on a surface (land_detector.cpp): a lean target
+        above 15 degrees (LAND_CHECK_LARGE_ANGLE_CD), or no descent demanded (the throttle mix then stays high).
+        LAND and RTL soften their horizontal target once the vehicle may be landed, so the lean stays small there."""
+        if self.mode != Mode.GUIDED or self._guided.kind == "takeoff":
+            return False
+        return self.world.vehicle.lean_target_rad > LAND_CHECK_LARGE_ANGLE_RAD or cmd.v_world_sp[2] <= 0.0
 
     def _control(self, dt: float) -> VehicleCommand:
         if not self.armed:
@@ -349,7 +358,7 @@ class Autopilot:
             v, yaw_rate = self._stabilize_control(), 0.0
         if self.land_complete and not (self.mode == Mode.GUIDED and self._guided.kind == "takeoff"):
             # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
-            return VehicleCommand(motors_on=True)
+            return VehicleCommand(motors_on=True, ground_idle=True)
         return VehicleCommand(tuple(v), yaw_rate, motors_on=True)
 
     def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:

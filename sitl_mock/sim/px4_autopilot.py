@@ -227,7 +227,7 @@ class Px4Autopilot(Autopilot):
             self.mode = Px4Mode.AUTO_RTL
             self._in_failsafe = True
 
-    def _land_detector(self) -> None:
+    def _land_detector(self, cmd: VehicleCommand) -> None:   # PX4 checks speed, not the lean
         w, c = self.world, self.config
         if not self.armed:
             self.land_complete = True
@@ -268,7 +268,7 @@ class Px4Autopilot(Autopilot):
         else:
             v = self._hold(self._hold_p)
         if self.land_complete and self.mode != Px4Mode.AUTO_TAKEOFF:
-            return VehicleCommand(motors_on=True)     # landed: idle, only a takeoff lifts it
+            return VehicleCommand(motors_on=True, ground_idle=True)     # landed: idle, only a takeoff lifts it
         return VehicleCommand(tuple(v), yaw_rate, motors_on=True)
 
     def _offboard_control(self, dt: float) -> tuple[np.ndarray, float]:

@@ -132,6 +132,7 @@ class VehicleCommand:
     v_world_sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rate_sp: float = 0.0
     motors_on: bool = False        # spinning enough to fly (not idle, not disarmed)
+    ground_idle: bool = False      # landed: the autopilot holds its controller reset (make_safe_ground_handling)
 
 
 @dataclass
@@ -336,20 +337,38 @@ class Multicopter:
     def reset(self) -> None:
         """The autopilot's controller starts again from the vehicle's present motion (at lift-off)."""
         self._control.reset(self.state)
+        self.lean_target_rad = 0.0
 
-    def step(self, dt: float, cmd: VehicleCommand, wind_world: np.ndarray) -> None:
-        c, s = self.config, self.state
+    def _setpoint(self, cmd: VehicleCommand) -> np.ndarray:
+        c = self.config
         v_sp = np.array(cmd.v_world_sp, dtype=float)
         speed_xy = math.hypot(v_sp[0], v_sp[1])
         if speed_xy > self._vmax_xy:
             v_sp[:2] *= self._vmax_xy / speed_xy
         v_sp[2] = min(max(v_sp[2], -c.vmax_z_mps), c.vmax_z_mps)
+        return v_sp
 
-        if cmd.motors_on:
-            a, thrust_xy = self._control.step(dt, v_sp, s, wind_world)
-        else:
-            a, thrust_xy = np.array([0.0, 0.0, GRAVITY_MPS2]), (0.0, 0.0)   # unpowered: falls
-            self._control.reset(s)
+    def _run_control(self, dt: float, v_sp: np.ndarray, cmd: VehicleCommand, wind_world: np.ndarray):
+        if not cmd.motors_on or cmd.ground_idle:
+            self._control.reset(self.state)
+            self.lean_target_rad = 0.0
+            return np.array([0.0, 0.0, GRAVITY_MPS2]), (0.0, 0.0)   # unpowered: falls
+        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world)
+        self.lean_target_rad = math.atan2(math.hypot(thrust_xy[0], thrust_xy[1]), GRAVITY_MPS2)
+        return a, thrust_xy
+
+    def step_carried(self, dt: float, cmd: VehicleCommand, wind_world: np.ndarray) -> None:
+        """A surface carries the airframe (the world moves it): the controller runs on all the same, so its
+        targets and integrator move with the command, and `lean_target_rad` says what it asks for. On a
+        moving deck ArduCopter's GUIDED position target follows the commanded velocity, not the deck; the
+        gap winds the lean up to ANGLE_MAX while the body sits level (real SITL, ship at 1 m/s: the desired
+        roll grew from 1 to 30 degrees in 4 s after contact)."""
+        self._run_control(dt, self._setpoint(cmd), cmd, wind_world)
+
+    def step(self, dt: float, cmd: VehicleCommand, wind_world: np.ndarray) -> None:
+        c, s = self.config, self.state
+        v_sp = self._setpoint(cmd)
+        a, thrust_xy = self._run_control(dt, v_sp, cmd, wind_world)
         s.a_world = a
         s.v_world = s.v_world + a * dt
         s.p_world = s.p_world + s.v_world * dt

@@ -108,6 +108,8 @@ class World:
         if self.contact and cmd.motors_on and cmd.v_world_sp[2] < -LIFTOFF_CLIMB_MPS:
             self.contact = None                       # lift-off
             self.vehicle.reset()                      # the controller starts from the deck's motion
+        if self.contact:
+            self.vehicle.step_carried(dt, cmd, self.wind_world())
         if self.contact == "deck":
             self._ride_deck()
         elif self.contact == "ground":
