@@ -25,7 +25,10 @@ prediction:                     # section 3.3.2
   enabled: true
   time_step_s: 0.1
   path_time_s: 0.1
-  target_index: 1
+  target_index: 0               # (differs) chase the deck where it is: with the velocity fed forward, the paper's
+                                # point 0.1 s ahead makes the UAV lead the deck by 0.1-0.15 s; lockstep, 5
+                                # attempts, seed 1, touchdown error at (0.7, 0.07) 0.086 -> 0.032 m, at (1.0, 0.1)
+                                # 0.133 -> 0.047 m (docs/design-notes.md)
   q_model: white_noise          # (differs) filterpy's discrete white-noise acceleration model, scaled by dt
   q: 0.5                        # acceleration variance, m^2/s^4
   r: 0.01                       # (differs) measurement variance, m^2 (about 0.1 m std)
@@ -42,6 +45,9 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
   descent_low_mps: 2.0
   descent_switch_m: 0.7
   deadband_m: 0.0
+  integral_zone_m: 0.3          # (differs) integrate only errors under 0.3 m: the 1-1.4 m the deck gains during the
+                                # takeoff, integrated, overshot by 0.6 m and took 5 s to unwind; lockstep, 5
+                                # attempts, seed 1, tracking MAE at (0.7, 0.07) 0.089 / 0.084 -> 0.025 / 0.020 m
   feed_forward: true            # (differs) the deck's estimated velocity fed forward, the PI on what is left: at
                                 # (0.7, 0.07) lockstep, 10 attempts, touchdown error 0.22 -> 0.08 m (docs/design-notes.md)
 mission:                        # section 3.1

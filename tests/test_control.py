@@ -46,6 +46,21 @@ def test_anti_windup_bounds_the_integral_and_recovers_fast():
     assert steps < 10                      # conditional integration: nothing to unwind
 
 
+def test_an_integral_zone_leaves_a_large_unsaturated_error_to_the_proportional_term():
+    # Catching up 1 m behind the deck after a takeoff: the paper's PI integrates it, and overshoots later.
+    paper, zoned = HeightAdaptivePI(PAPER), HeightAdaptivePI(ControlConfig(integral_zone_m=0.3))
+    for _ in range(30):                        # 3 s at 1 m: not saturated (0.7 m/s < 2 m/s)
+        paper.step((1.0, 0.0), 4.0, 0.1)
+        zoned.step((1.0, 0.0), 4.0, 0.1)
+    assert paper.step((0.0, 0.0), 4.0, 0.1)[0] > 0.5     # 0.6 m/s left over with nothing to correct
+    assert zoned.step((0.0, 0.0), 4.0, 0.1)[0] == 0.0
+    for _ in range(10):                        # a small residual is still integrated away
+        zoned.step((0.1, 0.0), 4.0, 0.1)
+    assert zoned.step((0.0, 0.0), 4.0, 0.1)[0] > 0.0
+    with pytest.raises(ValueError, match="integral_zone_m"):
+        ControlConfig(integral_zone_m=0.0)
+
+
 def test_output_keeps_direction_under_the_limit():
     pi = HeightAdaptivePI(PAPER)
     u = pi.step((10.0, 10.0), 4.0, 0.0)

@@ -1,8 +1,11 @@
 """Every transition of the mission state machine (section 3.1, Figure 2)."""
 
+import math
+
 from companion.core.control import ControlConfig
 from companion.core.mission import (
-    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Mission, MissionConfig, MissionInputs, PlatformLost, Signal, State,
+    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Contact, Mission, MissionConfig, MissionInputs, PlatformLost, Signal,
+    State,
 )
 from companion.core.requests import SetMode, Takeoff
 
@@ -145,6 +148,23 @@ def test_contact_without_the_autopilots_landed_state_climbs_off_after_the_confir
     out = m.step(inputs(8.1, signals={Signal.LAND}, height_m=CONTROL.tracking_height_m,
                         range_m=CONTROL.tracking_height_m))
     assert out.state == State.LANDING                                    # back at height, it lands again
+
+
+def test_contact_on_a_turning_deck_trusts_the_speed_not_the_stale_direction_of_the_estimate():
+    m = mission(State.LANDING)
+    # Unseen on the deck, the estimate still points where the deck went 3 s ago (0.25 rad at 0.083 rad/s).
+    deck = dict(seen=False, range_m=0.01, height_m=0.01, vz_uav_mps=0.0, v_uav_world=(1.0, 0.0),
+                v_platform_world=(math.cos(0.35), math.sin(0.35)))
+    m.step(inputs(1.0, **deck))
+    out = m.step(inputs(1.4, **deck))
+    assert any(isinstance(e, Contact) for e in out.events)
+
+
+def test_disarmed_by_the_autopilot_on_the_ground_during_landing_ends_the_landing():
+    m = mission(State.LANDING)
+    out = m.step(inputs(1.0, seen=False, range_m=0.2, height_m=0.0, armed=False, landed_state=LANDED_ON_GROUND))
+    assert out.state == State.LANDED and out.vz_mps is None
+    assert "disarmed" in str(out.events[-1])
 
 
 def test_touchdown_refused_when_the_uav_is_not_moving_with_the_platform():

@@ -6,8 +6,9 @@ the paper's fit is Kp = 0.7 exp(-0.002 z) and Ki = 0.2 exp(-0.002 z). (Over
 the form stays so that another fit can use it.) The error is the platform's
 position relative to the UAV in the level frame (forward, right), so a
 positive error asks for a positive velocity. The integral stops while the
-output is saturated and is clamped to the output limit (anti-windup), and
-errors inside the deadband count as zero.
+output is saturated and is clamped to the output limit (anti-windup), only
+errors inside `integral_zone_m` are integrated, and errors inside the
+deadband count as zero.
 """
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ class ControlConfig:
     ki_t: float = 0.002
     v_max_mps: float = 2.0         # horizontal command limit (the airframe's)
     deadband_m: float = 0.0
+    integral_zone_m: float = math.inf  # integrate only errors smaller than this (the paper: all); a large error is
+                                       # the P's and the feed-forward's, and its integral is an overshoot to come
     tracking_height_m: float = 4.0  # section 3.1: nominal height above the deck
     climb_mps: float = 1.0         # taking off and re-localizing (section 3.1)
     descent_high_mps: float = 0.3  # landing, above the switch height (section 3.3.1)
@@ -43,6 +46,11 @@ class ControlConfig:
     align_heading: bool = False
     yaw_gain_per_s: float = 1.0
     yaw_rate_max_radps: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.integral_zone_m > 0.0:
+            raise ValueError(f"control.integral_zone_m: must be > 0 (.inf integrates every error), "
+                             f"got {self.integral_zone_m!r}")
 
 
 @dataclass
@@ -76,7 +84,7 @@ class HeightAdaptivePI:
             # Anti-windup: no integration while the output is saturated in the
             # error's direction, and the integral term alone never exceeds the limit.
             saturated = abs(kp * e + ki * axis.integral) >= c.v_max_mps and (kp * e + ki * axis.integral) * e > 0
-            if not saturated:
+            if not saturated and abs(e) < c.integral_zone_m:
                 axis.integral += e * dt
             if ki > 0:
                 limit = c.v_max_mps / ki

@@ -298,6 +298,12 @@ class Mission:
                 return self._out(vz, True, requests, events)
 
         if self.state == State.LANDING:
+            if not x.armed and x.landed_state == LANDED_ON_GROUND:
+                # Down and disarmed by the autopilot itself (DISARM_DELAY, a failsafe) before the mission saw the
+                # touchdown: nothing can fly it now, so the landing is over.
+                self._go(State.LANDED, events, "the autopilot reports landed and disarmed")
+                m.last_request.clear()
+                return self._out(None, False, requests, events)
             if Signal.ABORT in x.signals:
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "abort signal")
@@ -363,7 +369,10 @@ class Mission:
         if x.vz_uav_mps is not None and abs(x.vz_uav_mps) > c.touchdown_vz_max_mps:
             return False
         if x.v_uav_world is not None and x.v_platform_world is not None:
-            dv = math.hypot(x.v_uav_world[0] - x.v_platform_world[0], x.v_uav_world[1] - x.v_platform_world[1])
+            # Speeds, not velocities: the ground stops the UAV, the deck carries it at its speed; the estimate's
+            # direction goes stale unseen on a turning deck (real SITL, ship at 1 m/s: a contact refused for 76 s
+            # while ArduCopter reported ON_GROUND and disarmed).
+            dv = abs(math.hypot(*x.v_uav_world[:2]) - math.hypot(*x.v_platform_world[:2]))
             if dv > c.touchdown_velocity_tol_mps:
                 return False
         return True
