@@ -152,7 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "through `attach`) instead of the mock; copter.parm must lie next to it or in "
                            "$ARDUPILOT_SITL_PARAMS (config/ardupilot/README.md)")
     demo.add_argument("--ship-speed", type=_positive_float, default=0.5, metavar="M/S",
-                      help="with --ardupilot: the ship's speed on its 12 m circle (default 0.5)")
+                      help="with --ardupilot: the ship's speed on its circle (default 0.5)")
+    demo.add_argument("--ship-circle", type=_positive_float, default=24.0, metavar="M",
+                      help="with --ardupilot: the diameter of the ship's circle, SIM_SHIP_PSIZE (default 24: 12 m "
+                           "radius; 200 for the 100 m circle of the fast-deck targets)")
     add_autopilot_argument(demo)
     demo.set_defaults(func=cmd_demo)
     attach = commands.add_parser("attach", add_help=False,
@@ -278,7 +281,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from sitl_mock.lab.ardupilot_demo import SitlError, run_ardupilot_demo
     try:
         ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",
-                                         echo=lambda text: print(text, flush=True))
+                                         echo=lambda text: print(text, flush=True), ship_circle_m=args.ship_circle)
     except SitlError as exc:
         print(f"{PROG} demo: {exc}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ from sitl_mock.wire.attach import Attach
 REPO = Path(__file__).resolve().parents[2]
 PARAMS_DIR = REPO / "config" / "ardupilot"
 SITL_PORTS = (5760, 5762, 5763)
+SHIP_CIRCLE_M = 24.0       # SIM_SHIP_PSIZE in config/ardupilot/ship.parm: a 12 m radius
 BOOT_S = 120.0             # EKF origin about 40 s after start, arming after it (config/ardupilot/README.md)
 RIDE_JUDGED_S = 8.0
 CYCLE_S = 45.0             # takeoff, 10 s of tracking, landing, rest: about 30 s; generous
@@ -62,10 +63,13 @@ def ports_free(ports=SITL_PORTS) -> bool:
     return True
 
 
-class ArduCopterSitl:
-    """One `arducopter` process in a folder of its own, with the ship at ship_speed_mps."""
 
-    def __init__(self, binary: Path | str, ship_speed_mps: float = 0.5, speedup: float = 1.0):
+class ArduCopterSitl:
+    """One `arducopter` process in a folder of its own, with the ship at ship_speed_mps on a circle of
+    ship_circle_m diameter (SIM_SHIP_PSIZE; ship.parm's 24 m unless given)."""
+
+    def __init__(self, binary: Path | str, ship_speed_mps: float = 0.5, speedup: float = 1.0,
+                 ship_circle_m: float | None = None):
         self.binary = Path(binary)
         if not (self.binary.is_file() and os.access(self.binary, os.X_OK)):
             raise SitlError(f"{self.binary}: not an executable arducopter binary")
@@ -77,7 +81,8 @@ class ArduCopterSitl:
         shutil.copy(copter_parm(self.binary), folder / "copter.parm")
         for name in ("rangefinder.parm", "ship.parm"):
             shutil.copy(PARAMS_DIR / name, folder / name)
-        (folder / "speed.parm").write_text(f"SIM_SHIP_SPEED {ship_speed_mps:g}\n")
+        size = "" if ship_circle_m is None else f"SIM_SHIP_PSIZE {ship_circle_m:g}\n"
+        (folder / "speed.parm").write_text(f"SIM_SHIP_SPEED {ship_speed_mps:g}\n{size}")
         self.log = open(folder / "sitl.log", "w")
         self.proc = subprocess.Popen(
             [str(self.binary), "--model", "+", "--speedup", f"{speedup:g}", "-I0", "-w", "--home", "40.0,-3.0,600,0",
@@ -97,16 +102,18 @@ class ArduCopterSitl:
 
 
 def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: float = 0.5, config: str = "ardupilot",
-                       echo=print, timeout_s: float | None = None) -> tuple[bool, str]:
+                       echo=print, timeout_s: float | None = None,
+                       ship_circle_m: float = SHIP_CIRCLE_M) -> tuple[bool, str]:
     """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line)."""
     wall0 = time.monotonic()
-    sitl = ArduCopterSitl(binary, ship_speed_mps)
+    sitl = ArduCopterSitl(binary, ship_speed_mps, ship_circle_m=ship_circle_m)
     attach = companion = None
     log_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-")
     try:
         command = [sys.executable, "-m", "companion.cli", "run", "--connect", "tcp:127.0.0.1:5760", "--config", config,
                    "--mission", "cycles", "--cycles", str(cycles), "--log-dir", log_dir.name]
-        echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a 12 m circle")
+        echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a {ship_circle_m / 2:g} m "
+             "circle")
         attach = Attach(frame_port=0, printer=lambda line: echo("attach: " + line))
         host, port = attach.frame_address
         command += ["--camera", f"sim:{host}:{port}"]
@@ -133,7 +140,8 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
     td = f"touchdown error mean {sum(errors) / len(errors):.3f} m max {max(errors):.3f} m" if errors else \
         "no landing on the deck"
     ok = code == 0 and len(landed) == cycles
-    summary = (f"demo {'OK' if ok else 'FAILED'} (ArduCopter SITL, ship {ship_speed_mps:g} m/s): {len(landed)}/{cycles} "
+    summary = (f"demo {'OK' if ok else 'FAILED'} (ArduCopter SITL, ship {ship_speed_mps:g} m/s, radius "
+               f"{ship_circle_m / 2:g} m): {len(landed)}/{cycles} "
                f"landed on the platform ({len(tds)} contacts), {reloc} re-localizations, MAE x {e.mae_x:.3f} m "
                f"y {e.mae_y:.3f} m, {td}; {time.monotonic() - wall0:.0f} s; companion exit {code}")
     return ok, summary
