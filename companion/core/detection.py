@@ -59,6 +59,8 @@ CENTROIDS = ("diagonals", "moments")
 _MAX_HUE = 180  # OpenCV's 8-bit hue runs 0..179 (degrees / 2)
 _MASK_ON = 255
 _ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no faster than the whole frame
+_LEVELS, _LEVELS_INT = np.arange(256.0), np.arange(256)
+_SAMPLE_STEP = 4  # blobs are found on every 4th pixel of every 4th row (a 160 x 120 sample of a 640 x 480 frame)
 
 
 @dataclass(frozen=True)
@@ -246,16 +248,18 @@ class PlatformDetector:
         """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content).
 
         search_box (u0, v0, u1, v1): where the deck is expected (around the last detection); searched first,
-        and the whole frame only if the deck is not found whole inside it. The whole frame is searched on a
-        half-size mask first, and only the blobs it finds at full resolution."""
+        and the whole frame only if the deck is not found whole inside it. Either is searched in two steps:
+        red blobs are found on a sample of every _SAMPLE_STEP-th pixel of every _SAMPLE_STEP-th row, and
+        each is then examined at full resolution in a box around it."""
         if not is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
             return None
-        box = worthwhile_box(search_box, bgr_frame.shape[1], bgr_frame.shape[0], min_side_px=8)
+        height, width = bgr_frame.shape[:2]
+        box = worthwhile_box(search_box, width, height, min_side_px=8)
         if box is not None:
-            found = self._search(bgr_frame, box, expected_area_px)
+            found = self._best_in(bgr_frame, box, expected_area_px)
             if found is not None:
                 return found
-        return self._acquire(bgr_frame, expected_area_px)
+        return self._best_in(bgr_frame, (0, 0, width, height), expected_area_px)
 
     def red_mask(self, bgr: np.ndarray) -> np.ndarray:
         return self._red(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))
@@ -264,32 +268,52 @@ class PlatformDetector:
         """Algorithm 1's colour threshold: red wraps around hue 0."""
         return cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
 
-    def _acquire(self, bgr: np.ndarray, expected_area_px: float | None) -> Detection | None:
-        """The whole frame: red blobs found on a half-size mask, each then examined at full resolution."""
-        height, width = bgr.shape[:2]
-        small = cv2.resize(bgr, (width // 2, height // 2), interpolation=cv2.INTER_NEAREST)
-        blobs, _ = cv2.findContours(self.red_mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        areas = [cv2.contourArea(b) for b in blobs]
+    def _best_in(self, bgr: np.ndarray, region: tuple[int, int, int, int],
+                 expected_area_px: float | None) -> Detection | None:
         best, best_key = None, None
-        for i in sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: self.config.max_blobs]:
-            if 4.0 * areas[i] < self.config.min_area_px:
-                break
-            x, y, w, h = cv2.boundingRect(blobs[i])
-            pad = self._pad_px + 4
-            box = (max(2 * x - pad, 0), max(2 * y - pad, 0), min(2 * (x + w) + pad, width), min(2 * (y + h) + pad, height))
+        for box in self._blob_boxes(bgr, region):
             found = self._search(bgr, box, expected_area_px)
             key = None if found is None else _preference(found, expected_area_px)
             if key is not None and (best_key is None or key > best_key):
                 best, best_key = found, key
         return best
 
+    def _blob_boxes(self, bgr: np.ndarray, region: tuple[int, int, int, int]) -> list[tuple[int, int, int, int]]:
+        """Full-resolution boxes (u0, v0, u1, v1) around the largest red blobs of the region (u0, v0, u1, v1),
+        found on its sample of every s-th pixel of every s-th row (s = _SAMPLE_STEP): sample (x, y) is pixel
+        (u0 + s x, v0 + s y), so a blob's pixels lie within s - 1 of its samples' bounding box. A blob on a
+        side of the region that is not the image's border is left out: it goes on outside the region. A region
+        too small to sample is one box itself."""
+        u0, v0, u1, v1 = region
+        s, c = _SAMPLE_STEP, self.config
+        cols, rows = (u1 - u0) // s, (v1 - v0) // s
+        if cols < 2 or rows < 2:
+            return [region]
+        height, width = bgr.shape[:2]
+        # INTER_NEAREST at an exact integer ratio takes source pixel s * x, a sample without averaging.
+        sample = cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
+        blobs, _ = cv2.findContours(self.red_mask(sample), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        areas = [cv2.contourArea(b) for b in blobs]
+        cut_sides = (u0 > 0, v0 > 0, u1 < width, v1 < height)
+        pad = s + self._pad_px
+        boxes = []
+        for i in sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: c.max_blobs]:
+            x, y, w, h = cv2.boundingRect(blobs[i])
+            at_side = (x <= 0, y <= 0, x + w >= cols, y + h >= rows)
+            # The samples' box times s * s bounds the blob's pixel count from above (its area is not monotone
+            # in the contour's, so every one of the largest is looked at).
+            if s * s * w * h < c.min_area_px or any(cut and at for cut, at in zip(cut_sides, at_side)):
+                continue
+            boxes.append((max(u0 + s * x - pad, 0), max(v0 + s * y - pad, 0),
+                          min(u0 + s * (x + w) + pad, width), min(v0 + s * (y + h) + pad, height)))
+        return boxes
+
     def _search(self, bgr: np.ndarray, box: tuple[int, int, int, int], expected_area_px: float | None) -> Detection | None:
-        """The best deck inside box (u0, v0, u1, v1) of the frame. A blob the box cuts (touching a side of it
-        that is not the image's border) is no deck: it may be one seen only in part."""
+        """The best deck inside box (u0, v0, u1, v1) of the frame, at full resolution. A blob the box cuts
+        (touching a side of it that is not the image's border) is no deck: it may be one seen only in part."""
         u0, v0, u1, v1 = box
         height, width = bgr.shape[:2]
-        region = np.ascontiguousarray(bgr[v0:v1, u0:u1])
-        hsv = cv2.cvtColor(region, cv2.COLOR_BGR2HSV)
+        hsv = cv2.cvtColor(np.ascontiguousarray(bgr[v0:v1, u0:u1]), cv2.COLOR_BGR2HSV)
         red = self._red(hsv)
         if self._open_kernel is not None:
             # Drops red specks (a noisy or textured frame would give thousands of blobs) yet keeps
@@ -308,7 +332,8 @@ class PlatformDetector:
             at_side = (bx <= 0, by <= 0, bx + bw >= red.shape[1], by + bh >= red.shape[0])
             if any(cut and at for cut, at in zip(cut_sides, at_side)):
                 continue
-            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px, (u0, v0), (width, height)):
+            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px, (u0, v0), (width, height),
+                                                   alone=len(blobs) == 1):
                 key = _preference(candidate, expected_area_px)
                 if best_key is None or key > best_key:
                     best, best_key = candidate, key
@@ -316,35 +341,37 @@ class PlatformDetector:
 
     # ---- one red blob ---------------------------------------------------
 
-    def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None):
+    def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None, alone=False):
         """Detections for the deck-top-level parts of one red blob of a region whose top-left is origin (u, v)
-        in the image of image_size (width, height)."""
+        in the image of image_size (width, height); alone: the blob is the region's only one."""
         roi, offset = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
-        # The blob's own pixels (holes filled): another blob may share the box.
-        inside = np.zeros(red[roi].shape, np.uint8)
-        cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+        if alone:
+            blob_mask = red[roi]
+        else:
+            # The blob's own pixels (holes filled): another blob may share the box.
+            inside = np.zeros(red[roi].shape, np.uint8)
+            cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+            blob_mask = cv2.bitwise_and(red[roi], inside)
         width, height = image_size or (red.shape[1], red.shape[0])
         offset = offset + np.asarray(origin, float)
-        blob_mask = cv2.bitwise_and(red[roi], inside)
         found = False
-        for top in self._tops(hsv[roi][..., 2], blob_mask):
+        for top in self._tops(hsv[roi], blob_mask):
             for detection in self._parts(top, offset, width, height, expected_area_px):
                 found = True
                 yield detection
             if found:
                 return
 
-    def _tops(self, val, blob_mask):
+    def _tops(self, hsv, blob_mask):
         """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean), then
         the whole blob, for a split that found no deck (say a ring of compressed edge pixels split from the
         top: the split must not depend on how one renderer draws decks)."""
         c = self.config
         if c.split_shaded_sides:
-            threshold, separation, contrast = _otsu_u8(val[blob_mask > 0])
+            value_counts = cv2.calcHist([hsv], [2], blob_mask, [256], [0, 256]).ravel()
+            threshold, separation, contrast = _otsu_u8(value_counts)
             if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
-                top = blob_mask.copy()
-                top[val <= threshold] = 0
-                yield top
+                yield cv2.bitwise_and(blob_mask, cv2.inRange(hsv, (0, 0, threshold + 1), (255, 255, 255)))
         yield blob_mask
 
     def _parts(self, top, offset, width, height, expected_area_px):
@@ -485,12 +512,16 @@ def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> 
         members = (side == k) & (deviation <= c.hough_side_angle_tol_rad)
         if not members.any():
             return None
-        points = np.concatenate((a[members], b[members]))
+        points = np.concatenate((a[members], b[members])) - centre
         weights = np.concatenate((length[members], length[members]))
-        lines.append(_tls_lines(points, weights[None, :])[0])
+        fitted = _tls_lines(points, weights[None, :])
+        if fitted is None:
+            return None
+        lines.append(fitted[0])
     corners = _intersect_adjacent(lines)
     if corners is None:
         return None
+    corners += centre
     return _refine_sides(corners, _subpixel_edge_points(blurred, edges), c, outward_px=0.0)
 
 
@@ -524,40 +555,66 @@ def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
 def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
     """Re-fit each side to the boundary points along it (trimmed at the rounded corners), move it outward_px
     away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the major axis of
-    its points' scatter, in closed form for 2 x 2); the four sides are fitted at once."""
-    p = corners
-    side = np.roll(corners, -1, axis=0) - p                              # 4 x 2
-    side_len = np.hypot(side[:, 0], side[:, 1])
-    if side_len.min() < 2.0:
+    its points' scatter, in closed form for 2 x 2). Coordinates are taken about the corners' mean, so the
+    normals point outwards where a line's constant is negative, and the raw moments stay well conditioned.
+
+    One matrix product gives every point's position along each side (0..1 between its corners) and its
+    distance across it; the four sides are fitted at once, the 4-vector arithmetic in plain floats."""
+    q = corners.tolist()
+    cu, cv = sum(u for u, _ in q) / 4.0, sum(v for _, v in q) / 4.0
+    along_rows, across_rows = [], []
+    for (u0, v0), (u1, v1) in zip(q, q[1:] + q[:1]):
+        su, sv = u1 - u0, v1 - v0
+        length2 = su * su + sv * sv
+        if length2 < 4.0:
+            return None
+        length = math.sqrt(length2)
+        pu, pv = u0 - cu, v0 - cv
+        along_rows.append((su / length2, sv / length2, -(pu * su + pv * sv) / length2))
+        across_rows.append((-sv / length, su / length, (pu * sv - pv * su) / length))
+    points = _homogeneous(boundary, cu, cv)                                # N x 3: (u - cu, v - cv, 1)
+    coords = points @ np.array(along_rows + across_rows).T                  # N x 8
+    half_span = 0.5 - c.side_fit_trim_frac
+    near = (np.abs(coords[:, :4] - 0.5) <= half_span) & (np.abs(coords[:, 4:]) <= c.side_fit_inlier_px)
+    lines = _tls_lines_h(points, near.astype(float).T)
+    if lines is None:
         return None
-    rel = boundary[None, :, :] - p[:, None, :]                          # 4 x N x 2
-    along = (rel[..., 0] * side[:, 0:1] + rel[..., 1] * side[:, 1:2]) / (side_len**2)[:, None]
-    across = np.abs(rel[..., 1] * side[:, 0:1] - rel[..., 0] * side[:, 1:2]) / side_len[:, None]
-    near = ((across <= c.side_fit_inlier_px) & (along >= c.side_fit_trim_frac)
-            & (along <= 1.0 - c.side_fit_trim_frac)).astype(float)      # 4 x N weights
-    if near.sum(axis=1).min() < 2:
-        return None
-    lines = _tls_lines(boundary, near)
-    centre = corners.mean(axis=0)
-    lines[lines[:, :2] @ centre + lines[:, 2] > 0.0] *= -1.0               # orient the normals outwards
-    lines[:, 2] -= outward_px
-    return _intersect_adjacent(list(lines))
+    oriented = [(a, b, d) if d <= 0.0 else (-a, -b, -d) for a, b, d in lines]
+    refined = _intersect_adjacent([(a, b, d - outward_px) for a, b, d in oriented])
+    return None if refined is None else refined + (cu, cv)
 
 
-def _tls_lines(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def _homogeneous(points: np.ndarray, cu: float, cv: float) -> np.ndarray:
+    out = np.empty((len(points), 3))
+    out[:, 0] = points[:, 0] - cu
+    out[:, 1] = points[:, 1] - cv
+    out[:, 2] = 1.0
+    return out
+
+
+def _tls_lines(points: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
     """K homogeneous lines (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, each minimising the squared distances
-    of the N points weighted by its row of weights (K x N): the scatter matrix's major axis, closed form for 2 x 2."""
-    n = weights.sum(axis=1)
-    x, y = points[:, 0], points[:, 1]
-    mx, my = weights @ x / n, weights @ y / n
-    dx, dy = x[None, :] - mx[:, None], y[None, :] - my[:, None]
-    sxx, syy, sxy = (weights * dx * dx).sum(axis=1), (weights * dy * dy).sum(axis=1), (weights * dx * dy).sum(axis=1)
-    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    a, b = -np.sin(theta), np.cos(theta)
-    return np.column_stack((a, b, -(a * mx + b * my)))
+    of the N points (N x 2, best near 0) weighted by its row of weights (K x N); None if a row has fewer
+    than two points' weight."""
+    return _tls_lines_h(_homogeneous(points, 0.0, 0.0), weights)
 
 
-def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
+def _tls_lines_h(points_h: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
+    """_tls_lines on points given as N x 3 (x, y, 1): the scatter matrix's major axis, closed form for 2 x 2,
+    from the weighted raw moments (1, x, y, xx, yy, xy) of each row, one matrix product for all."""
+    products = points_h[:, [2, 0, 1, 0, 1, 0]] * points_h[:, [2, 2, 2, 0, 1, 1]]
+    lines = []
+    for n, sx, sy, sxx, syy, sxy in (weights @ products).tolist():
+        if n < 2.0:
+            return None
+        mx, my = sx / n, sy / n
+        theta = 0.5 * math.atan2(2.0 * (sxy - n * mx * my), (sxx - n * mx * mx) - (syy - n * my * my))
+        a, b = -math.sin(theta), math.cos(theta)
+        lines.append((a, b, -(a * mx + b * my)))
+    return lines
+
+
+def _intersect_adjacent(lines) -> np.ndarray | None:
     """Corner i = side i x side i+1 (sides in order around the polygon); None if two are near parallel."""
     corners = []
     for i in range(4):
@@ -581,16 +638,18 @@ def order_clockwise(corners: np.ndarray) -> np.ndarray:
 
 
 def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> float | None:
-    """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one."""
-    edges = np.roll(corners, -1, axis=0) - corners
-    turns = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-    if c.require_convex and not (np.all(turns > 0.0) or np.all(turns < 0.0)):
+    """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one (plain floats: four
+    points are far cheaper in Python than in numpy)."""
+    pts = corners.tolist()
+    edges = [(pts[(i + 1) % 4][0] - pts[i][0], pts[(i + 1) % 4][1] - pts[i][1]) for i in range(4)]
+    turns = [edges[i][0] * edges[(i + 1) % 4][1] - edges[i][1] * edges[(i + 1) % 4][0] for i in range(4)]
+    if c.require_convex and not (all(t > 0.0 for t in turns) or all(t < 0.0 for t in turns)):
         return None
-    sides = np.hypot(edges[:, 0], edges[:, 1])
-    diagonals = np.hypot(*(corners[2] - corners[0])), np.hypot(*(corners[3] - corners[1]))
-    if sides.min() <= 0.0 or min(diagonals) <= 0.0:
+    sides = [math.hypot(*e) for e in edges]
+    diagonals = (math.dist(pts[0], pts[2]), math.dist(pts[1], pts[3]))
+    if min(sides) <= 0.0 or min(diagonals) <= 0.0:
         return None
-    side_ratio = sides.max() / sides.min()
+    side_ratio = max(sides) / min(sides)
     if side_ratio > c.max_side_ratio or max(diagonals) / min(diagonals) > c.max_diagonal_ratio:
         return None
     quad_area = polygon_area(corners)
@@ -601,18 +660,23 @@ def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> flo
 
 
 def polygon_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
+    """The shoelace formula."""
+    pts = np.asarray(poly, float).tolist()
+    return 0.5 * abs(sum(u0 * v1 - u1 * v0 for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1])))
 
 
 def _polygon_centroid(poly: np.ndarray) -> np.ndarray | None:
     """First-order moment of area over area (Algorithm 1, step 9), by the shoelace formula."""
-    x, y = poly[:, 0], poly[:, 1]
-    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
-    twice_area = float(cross.sum())
+    pts = np.asarray(poly, float).tolist()
+    twice_area = cu = cv = 0.0
+    for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1]):
+        cross = u0 * v1 - u1 * v0
+        twice_area += cross
+        cu += (u0 + u1) * cross
+        cv += (v0 + v1) * cross
     if abs(twice_area) < 1e-9:
         return None
-    return np.array([np.sum((x + np.roll(x, -1)) * cross), np.sum((y + np.roll(y, -1)) * cross)]) / (3.0 * twice_area)
+    return np.array([cu, cv]) / (3.0 * twice_area)
 
 
 def _diagonal_crossing(corners: np.ndarray) -> np.ndarray | None:
@@ -664,8 +728,9 @@ def is_bgr8(frame: object) -> bool:
     )
 
 
-def _otsu_u8(values: np.ndarray) -> tuple[int, float, float]:
-    """Otsu's threshold t of uint8 values (classes <= t and > t), the classes' separation and contrast.
+def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
+    """Otsu's threshold t of uint8 values given as their 256-bin histogram (classes <= t and > t), the
+    classes' separation and contrast.
 
     Separation = (median_high - median_low) / mean of the classes' median absolute
     deviations: medians, because the anti-aliased rim pixels (red mixed with the
@@ -674,36 +739,35 @@ def _otsu_u8(values: np.ndarray) -> tuple[int, float, float]:
     (median_high - median_low) / median_high, which stays small when a
     saturated top is split in its own noise.
     """
-    counts = np.bincount(values, minlength=256).astype(float)
-    levels = np.arange(256.0)
-    w_low = np.cumsum(counts) / values.size
-    mu_low_sum = np.cumsum(counts * levels) / values.size
-    mu_total = mu_low_sum[-1]
+    counts = np.asarray(counts, float)
+    cum = np.cumsum(counts)
+    total = float(cum[-1])
+    if not total > 0.0:
+        return 255, 0.0, 0.0
+    w_low = cum / total
+    mu_low_sum = np.cumsum(counts * _LEVELS) / total
     w_both = w_low * (1.0 - w_low)
-    between = np.zeros(256)
     ok = w_both > 1e-12
-    between[ok] = (mu_total * w_low[ok] - mu_low_sum[ok]) ** 2 / w_both[ok]
+    between = np.divide((float(mu_low_sum[-1]) * w_low - mu_low_sum) ** 2, w_both, out=np.zeros(256), where=ok)
     t = int(np.argmax(between))
     if not ok[t]:
         return 255, 0.0, 0.0  # a single value: nothing to split
-    low, high = counts.copy(), counts.copy()
-    low[t + 1 :] = 0.0
-    high[: t + 1] = 0.0
-    (median_low, mad_low), (median_high, mad_high) = _median_mad(low), _median_mad(high)
+    # below[k]: how many values are under level k (k = 0..256), so a class's count in [lo, hi) is below[hi] - below[lo].
+    below = np.concatenate(((0.0,), cum))
+    (median_low, mad_low), (median_high, mad_high) = _median_mad(below, 0, t + 1), _median_mad(below, t + 1, 256)
     gap = median_high - median_low
     # Integer levels: a MAD of 0 means "under one level", not "exact".
     return t, gap / max(0.5 * (mad_low + mad_high), 0.5), gap / max(median_high, 1.0)
 
 
-def _median_mad(counts: np.ndarray) -> tuple[float, float]:
-    """Median and median absolute deviation of a 256-bin histogram."""
-    levels = np.arange(256.0)
-    cum = np.cumsum(counts)
-    median = levels[np.searchsorted(cum, 0.5 * cum[-1])]
-    deviation = np.abs(levels - median)
-    order = np.argsort(deviation, kind="stable")
-    cum_dev = np.cumsum(counts[order])
-    return float(median), float(deviation[order][np.searchsorted(cum_dev, 0.5 * cum_dev[-1])])
+def _median_mad(below: np.ndarray, lo: int, hi: int) -> tuple[float, float]:
+    """Median and median absolute deviation of the values at levels lo..hi-1 of a histogram given by below
+    (below[k]: the count under level k). The median is the first level with half the class at or under it;
+    the MAD the least d with half the class within d of the median (no sort)."""
+    base, half = below[lo], 0.5 * (below[hi] - below[lo])
+    median = int(np.searchsorted(below[lo + 1:hi + 1] - base, half)) + lo
+    within = below[np.minimum(median + 1 + _LEVELS_INT, hi)] - below[np.maximum(median - _LEVELS_INT, lo)]
+    return float(median), float(np.searchsorted(within, half))
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
