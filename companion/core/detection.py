@@ -61,6 +61,9 @@ _MASK_ON = 255
 _ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no faster than the whole frame
 _LEVELS, _LEVELS_INT = np.arange(256.0), np.arange(256)
 _SAMPLE_STEP = 4  # blobs are found on every 4th pixel of every 4th row (a 160 x 120 sample of a 640 x 480 frame)
+# A region of fewer pixels is searched at full resolution at once: finding its blobs on a sample first costs
+# about as much as it saves (measured with sitl_mock.lab.bench_detection's tracking boxes).
+_SAMPLE_MIN_PX = 20_000
 
 
 @dataclass(frozen=True)
@@ -282,12 +285,12 @@ class PlatformDetector:
         """Full-resolution boxes (u0, v0, u1, v1) around the largest red blobs of the region (u0, v0, u1, v1),
         found on its sample of every s-th pixel of every s-th row (s = _SAMPLE_STEP): sample (x, y) is pixel
         (u0 + s x, v0 + s y), so a blob's pixels lie within s - 1 of its samples' bounding box. A blob on a
-        side of the region that is not the image's border is left out: it goes on outside the region. A region
-        too small to sample is one box itself."""
+        side of the region that is not the image's border is left out: it goes on outside the region. A small
+        region (under _SAMPLE_MIN_PX) is one box itself."""
         u0, v0, u1, v1 = region
         s, c = _SAMPLE_STEP, self.config
         cols, rows = (u1 - u0) // s, (v1 - v0) // s
-        if cols < 2 or rows < 2:
+        if (u1 - u0) * (v1 - v0) < _SAMPLE_MIN_PX or cols < 2 or rows < 2:
             return [region]
         height, width = bgr.shape[:2]
         # INTER_NEAREST at an exact integer ratio takes source pixel s * x, a sample without averaging.
@@ -344,16 +347,16 @@ class PlatformDetector:
     def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None, alone=False):
         """Detections for the deck-top-level parts of one red blob of a region whose top-left is origin (u, v)
         in the image of image_size (width, height); alone: the blob is the region's only one."""
-        roi, offset = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
+        roi, (x0, y0) = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
         if alone:
             blob_mask = red[roi]
         else:
             # The blob's own pixels (holes filled): another blob may share the box.
             inside = np.zeros(red[roi].shape, np.uint8)
-            cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+            cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-x0, -y0))
             blob_mask = cv2.bitwise_and(red[roi], inside)
         width, height = image_size or (red.shape[1], red.shape[0])
-        offset = offset + np.asarray(origin, float)
+        offset = (x0 + origin[0], y0 + origin[1])
         found = False
         for top in self._tops(hsv[roi], blob_mask):
             for detection in self._parts(top, offset, width, height, expected_area_px):
@@ -397,12 +400,12 @@ class PlatformDetector:
             if detection is not None:
                 yield detection
 
-    def _roi(self, rect, width, height) -> tuple[tuple[slice, slice], np.ndarray]:
+    def _roi(self, rect, width, height) -> tuple[tuple[slice, slice], tuple[int, int]]:
         """The blob's bounding box grown by the blur/Canny margin (clamped to the image), and its top-left (u, v)."""
         x, y, w, h = rect
         x0, y0 = max(x - self._pad_px, 0), max(y - self._pad_px, 0)
         x1, y1 = min(x + w + self._pad_px, width), min(y + h + self._pad_px, height)
-        return (slice(y0, y1), slice(x0, x1)), np.array([x0, y0], float)
+        return (slice(y0, y1), slice(x0, x1)), (x0, y0)
 
     def _whole(self, mask, area, offset, expected_area_px) -> Detection | None:
         """A blob clear of the border: fit the quadrilateral, check the shape, take the centroid."""
@@ -421,8 +424,8 @@ class PlatformDetector:
         if centroid is None:
             return None
         return Detection(
-            centroid_px=_pair(centroid + offset),
-            corners_px=tuple(_pair(p) for p in corners + offset),
+            centroid_px=_shifted([centroid], offset)[0],
+            corners_px=_shifted(corners, offset),
             area_px=area,
             confidence=shape_score * _area_agreement(area, expected_area_px, c),
             clipped=False,
@@ -438,20 +441,20 @@ class PlatformDetector:
         if c.require_convex and solidity < c.min_fill_ratio:
             return None
         m = cv2.moments(mask, binaryImage=True)
-        centroid = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+        centroid = (m["m10"] / m["m00"], m["m01"] / m["m00"])
         box = order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
         visible = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
         # Only "not larger than expected" can be checked: a visible part is smaller than the deck.
         too_large = expected_area_px is not None and area > expected_area_px
         agreement = _area_agreement(area, expected_area_px, c) if too_large else 1.0
         return Detection(
-            centroid_px=_pair(centroid + offset),
-            corners_px=tuple(_pair(p) for p in box + offset),
+            centroid_px=_shifted([centroid], offset)[0],
+            corners_px=_shifted(box, offset),
             area_px=area,
             confidence=min(solidity, 1.0) * agreement * c.clipped_confidence_scale,
             clipped=True,
             method=c.method,
-            visible_px=tuple(_pair(p) for p in visible.reshape(-1, 2).astype(float) + offset),
+            visible_px=_shifted(visible.reshape(-1, 2), offset),
         )
 
 
@@ -469,7 +472,7 @@ def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> np.ndarray | Non
     if len(approx) != 4:
         return None
     # Contour points are the centres of the outermost mask pixels, half a pixel inside the mask's edge.
-    return _refine_sides(approx.reshape(4, 2).astype(float), outline.reshape(-1, 2).astype(float), c, outward_px=0.5)
+    return _refine_sides(approx.reshape(4, 2), outline.reshape(-1, 2), c, outward_px=0.5)
 
 
 def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
@@ -553,13 +556,13 @@ def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
 
 
 def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
-    """Re-fit each side to the boundary points along it (trimmed at the rounded corners), move it outward_px
-    away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the major axis of
-    its points' scatter, in closed form for 2 x 2). Coordinates are taken about the corners' mean, so the
-    normals point outwards where a line's constant is negative, and the raw moments stay well conditioned.
+    """Re-fit each side to the boundary points (N x 2) along it (trimmed at the rounded corners), move it
+    outward_px away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the
+    major axis of its points' scatter, in closed form for 2 x 2).
 
-    One matrix product gives every point's position along each side (0..1 between its corners) and its
-    distance across it; the four sides are fitted at once, the 4-vector arithmetic in plain floats."""
+    One matrix product gives every point's position along each side (0..1 between its corners, less 0.5)
+    and its distance across it, and one more the moments of each side's points; the 4-vector arithmetic is
+    in plain floats (numpy's per-call cost is most of the time on arrays this small)."""
     q = corners.tolist()
     cu, cv = sum(u for u, _ in q) / 4.0, sum(v for _, v in q) / 4.0
     along_rows, across_rows = [], []
@@ -569,46 +572,47 @@ def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig,
         if length2 < 4.0:
             return None
         length = math.sqrt(length2)
-        pu, pv = u0 - cu, v0 - cv
-        along_rows.append((su / length2, sv / length2, -(pu * su + pv * sv) / length2))
-        across_rows.append((-sv / length, su / length, (pu * sv - pv * su) / length))
-    points = _homogeneous(boundary, cu, cv)                                # N x 3: (u - cu, v - cv, 1)
-    coords = points @ np.array(along_rows + across_rows).T                  # N x 8
-    half_span = 0.5 - c.side_fit_trim_frac
-    near = (np.abs(coords[:, :4] - 0.5) <= half_span) & (np.abs(coords[:, 4:]) <= c.side_fit_inlier_px)
-    lines = _tls_lines_h(points, near.astype(float).T)
+        along_rows.append((su / length2, sv / length2, -(u0 * su + v0 * sv) / length2 - 0.5))
+        across_rows.append((-sv / length, su / length, (u0 * sv - v0 * su) / length))
+    points = _homogeneous(boundary)
+    limits = np.array((0.5 - c.side_fit_trim_frac,) * 4 + (c.side_fit_inlier_px,) * 4)
+    inside = np.abs(points @ np.array(along_rows + across_rows).T) <= limits   # N x 8
+    lines = _tls_lines_h(points, (inside[:, :4] & inside[:, 4:]).T.astype(float))
     if lines is None:
         return None
-    oriented = [(a, b, d) if d <= 0.0 else (-a, -b, -d) for a, b, d in lines]
-    refined = _intersect_adjacent([(a, b, d - outward_px) for a, b, d in oriented])
-    return None if refined is None else refined + (cu, cv)
+    # Normals outwards: the centre on the inner side of each line.
+    oriented = [(a, b, d) if a * cu + b * cv + d <= 0.0 else (-a, -b, -d) for a, b, d in lines]
+    return _intersect_adjacent([(a, b, d - outward_px) for a, b, d in oriented])
 
 
-def _homogeneous(points: np.ndarray, cu: float, cv: float) -> np.ndarray:
-    out = np.empty((len(points), 3))
-    out[:, 0] = points[:, 0] - cu
-    out[:, 1] = points[:, 1] - cv
-    out[:, 2] = 1.0
+def _homogeneous(points: np.ndarray) -> np.ndarray:
+    """N x 2 points as N x 3 float rows (x, y, 1). For integer points such as a contour's, every product and
+    sum of _tls_lines_h is an integer well under 2^53, so exact."""
+    out = np.ones((len(points), 3))
+    out[:, :2] = points
     return out
 
 
 def _tls_lines(points: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
     """K homogeneous lines (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, each minimising the squared distances
-    of the N points (N x 2, best near 0) weighted by its row of weights (K x N); None if a row has fewer
-    than two points' weight."""
-    return _tls_lines_h(_homogeneous(points, 0.0, 0.0), weights)
+    of the N points (N x 2, best near 0 unless integers) weighted by its row of weights (K x N); None if a row
+    has fewer than two points' weight."""
+    return _tls_lines_h(_homogeneous(points), weights)
+
+
+_MOMENT_FACTORS = (np.array([2, 0, 1, 0, 1, 0]), np.array([2, 2, 2, 0, 1, 1]))  # (x, y, 1) -> 1, x, y, xx, yy, xy
 
 
 def _tls_lines_h(points_h: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
     """_tls_lines on points given as N x 3 (x, y, 1): the scatter matrix's major axis, closed form for 2 x 2,
     from the weighted raw moments (1, x, y, xx, yy, xy) of each row, one matrix product for all."""
-    products = points_h[:, [2, 0, 1, 0, 1, 0]] * points_h[:, [2, 2, 2, 0, 1, 1]]
+    products = points_h[:, _MOMENT_FACTORS[0]] * points_h[:, _MOMENT_FACTORS[1]]
     lines = []
     for n, sx, sy, sxx, syy, sxy in (weights @ products).tolist():
         if n < 2.0:
             return None
         mx, my = sx / n, sy / n
-        theta = 0.5 * math.atan2(2.0 * (sxy - n * mx * my), (sxx - n * mx * mx) - (syy - n * my * my))
+        theta = 0.5 * math.atan2(2.0 * (sxy - sx * my), (sxx - sx * mx) - (syy - sy * my))
         a, b = -math.sin(theta), math.cos(theta)
         lines.append((a, b, -(a * mx + b * my)))
     return lines
@@ -630,7 +634,7 @@ def _intersect_adjacent(lines) -> np.ndarray | None:
 
 def order_clockwise(corners: np.ndarray) -> np.ndarray:
     """Clockwise on screen (v points down, so that is increasing atan2(v, u)), from the smallest u + v."""
-    pts = [(float(u), float(v)) for u, v in corners]
+    pts = [(float(u), float(v)) for u, v in np.asarray(corners).tolist()]
     cu, cv = sum(u for u, _ in pts) / len(pts), sum(v for _, v in pts) / len(pts)
     pts.sort(key=lambda q: math.atan2(q[1] - cv, q[0] - cu))
     first = min(range(len(pts)), key=lambda i: pts[i][0] + pts[i][1])
@@ -739,35 +743,30 @@ def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
     (median_high - median_low) / median_high, which stays small when a
     saturated top is split in its own noise.
     """
-    counts = np.asarray(counts, float)
-    cum = np.cumsum(counts)
+    below = np.empty(257)                       # below[k]: how many values are under level k
+    below[0] = 0.0
+    cum = np.cumsum(counts, dtype=float, out=below[1:])
     total = float(cum[-1])
     if not total > 0.0:
         return 255, 0.0, 0.0
-    w_low = cum / total
-    mu_low_sum = np.cumsum(counts * _LEVELS) / total
-    w_both = w_low * (1.0 - w_low)
-    ok = w_both > 1e-12
-    between = np.divide((float(mu_low_sum[-1]) * w_low - mu_low_sum) ** 2, w_both, out=np.zeros(256), where=ok)
-    t = int(np.argmax(between))
-    if not ok[t]:
+    # Between-class variance times total^4 (the same argmax): (mean_all w - mean_low-sum)^2 / (w (1 - w)).
+    level_sum = np.cumsum(counts * _LEVELS)
+    gap = float(level_sum[-1]) * cum - level_sum * total
+    t = int(np.argmax(gap * gap / np.maximum(cum * (total - cum), 1.0)))   # 0 where a class is empty
+    n_low = float(cum[t])
+    if not 0.0 < n_low < total:
         return 255, 0.0, 0.0  # a single value: nothing to split
-    # below[k]: how many values are under level k (k = 0..256), so a class's count in [lo, hi) is below[hi] - below[lo].
-    below = np.concatenate(((0.0,), cum))
-    (median_low, mad_low), (median_high, mad_high) = _median_mad(below, 0, t + 1), _median_mad(below, t + 1, 256)
-    gap = median_high - median_low
+    halves = (0.5 * n_low, 0.5 * (total - n_low))
+    # A class's median: the first level with half of it at or under it.
+    medians = (int(np.searchsorted(cum, halves[0])), int(np.searchsorted(cum, n_low + halves[1])))
+    # Its MAD: the least d with half of it within d of the median; both classes at once (no sort).
+    m = np.array(medians)[:, None]
+    within = (below[np.minimum(m + _LEVELS_INT + 1, ((t + 1,), (256,)))]
+              - below[np.maximum(m - _LEVELS_INT, ((0,), (t + 1,)))])
+    mad_low, mad_high = float(np.searchsorted(within[0], halves[0])), float(np.searchsorted(within[1], halves[1]))
+    spread = medians[1] - medians[0]
     # Integer levels: a MAD of 0 means "under one level", not "exact".
-    return t, gap / max(0.5 * (mad_low + mad_high), 0.5), gap / max(median_high, 1.0)
-
-
-def _median_mad(below: np.ndarray, lo: int, hi: int) -> tuple[float, float]:
-    """Median and median absolute deviation of the values at levels lo..hi-1 of a histogram given by below
-    (below[k]: the count under level k). The median is the first level with half the class at or under it;
-    the MAD the least d with half the class within d of the median (no sort)."""
-    base, half = below[lo], 0.5 * (below[hi] - below[lo])
-    median = int(np.searchsorted(below[lo + 1:hi + 1] - base, half)) + lo
-    within = below[np.minimum(median + 1 + _LEVELS_INT, hi)] - below[np.maximum(median - _LEVELS_INT, lo)]
-    return float(median), float(np.searchsorted(within, half))
+    return t, spread / max(0.5 * (mad_low + mad_high), 0.5), spread / max(medians[1], 1.0)
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
@@ -781,5 +780,7 @@ def _preference(d: Detection, expected_area_px: float | None) -> tuple[bool, flo
     return not d.clipped, d.area_px if expected_area_px is None else d.confidence
 
 
-def _pair(p: np.ndarray) -> tuple[float, float]:
-    return float(p[0]), float(p[1])
+def _shifted(points, offset: tuple[float, float]) -> tuple[tuple[float, float], ...]:
+    """Points (an N x 2 array or pairs) moved by offset (u, v), as plain floats."""
+    ou, ov = offset
+    return tuple((float(u) + ou, float(v) + ov) for u, v in (points.tolist() if isinstance(points, np.ndarray) else points))

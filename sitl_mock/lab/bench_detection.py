@@ -1,6 +1,7 @@
 """Accuracy and speed of the companion's deck detector on rendered frames, per method and centroid mode.
 
-Usage: python -m sitl_mock.lab.bench_detection [n_deck_frames]
+Usage: python -m sitl_mock.lab.bench_detection [n_deck_frames]   (accuracy table, then speed)
+       python -m sitl_mock.lab.bench_detection --steps            (where the time goes, per function)
 
 Frames (seeded, both ground textures, sensor noise on): heights 0.8-6 m above
 the deck top, roll and pitch within +-10 deg, any yaw of drone and deck, and
@@ -241,35 +242,92 @@ def paper_reference(bgr: np.ndarray, config: DetectionConfig = DetectionConfig()
     return best
 
 
+_TIMING_REPEATS = 5  # each frame timed this many times, the least kept: its cost when nothing preempts it
+
+
+def _least_ms(run, repeats: int = _TIMING_REPEATS) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
+
+
+def speed_frames(n: int = 300, seed: int = 1) -> list[tuple[_Frame, tuple[float, float, float, float] | None]]:
+    """Whole-deck frames above 1.5 m (textured ground, tilt, noise), each with the search box a tracking
+    pipeline would pass (None where the whole-frame search finds no deck): the last detection's box grown as the pipeline grows it (half its size, at least
+    24 px), the deck moved by 4 px between frames (0.24 m/s at 4 m, one 60 Hz frame)."""
+    detector = PlatformDetector(DetectionConfig())
+    out = []
+    for f in make_frames(n, 0, seed):
+        if f.kind != "whole" or not f.expected_area_px < _area_at_m(1.5):
+            continue
+        found = detector.detect(f.image, f.expected_area_px)
+        if found is None:
+            out.append((f, None))
+            continue
+        us, vs = zip(*found.corners_px)
+        shift = 4.0
+        grow = max(0.5 * max(max(us) - min(us), max(vs) - min(vs)), 24.0)
+        out.append((f, (min(us) - grow + shift, min(vs) - grow - shift, max(us) + grow + shift, max(vs) + grow - shift)))
+    return out
+
+
 def bench_speed(n: int = 300, seed: int = 1) -> dict:
-    """Median and p99 ms a frame, one core, on whole-deck frames above 1.5 m (textured ground, tilt, noise):
-    the paper's reference, our whole-frame search, and ours tracking (searching near the last detection, the
-    deck moved by a few pixels between frames as at 60 Hz)."""
-    frames = [f for f in make_frames(n, 0, seed) if f.kind == "whole" and f.expected_area_px < _area_at_m(1.5)]
+    """Median and p99 ms a frame, one core, on speed_frames: the paper's reference, our whole-frame search,
+    and ours tracking (searching near the last detection). Each frame's time is the least of
+    _TIMING_REPEATS runs, the reference's and ours interleaved, so the figures and their ratio hold on a
+    machine that other work shares."""
+    frames = speed_frames(n, seed)
     detector = PlatformDetector(DetectionConfig())
     threads_before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     times = {"paper reference (whole frame)": [], "ours, whole frame": [], "ours, tracking": []}
     try:
-        for f in frames:
-            for name, run in (("paper reference (whole frame)", lambda: paper_reference(f.image)),
-                              ("ours, whole frame", lambda: detector.detect(f.image, f.expected_area_px))):
-                t0 = time.perf_counter()
-                run()
-                times[name].append(1e3 * (time.perf_counter() - t0))
-            found = detector.detect(f.image, f.expected_area_px)
-            if found is None:
-                continue
-            us, vs = zip(*found.corners_px)
-            shift = 4.0                           # 0.24 m/s at 4 m, one 60 Hz frame: about 4 px
-            grow = max(0.5 * max(max(us) - min(us), max(vs) - min(vs)), 24.0)
-            box = (min(us) - grow + shift, min(vs) - grow - shift, max(us) + grow + shift, max(vs) + grow - shift)
-            t0 = time.perf_counter()
-            detector.detect(f.image, f.expected_area_px, search_box=box)
-            times["ours, tracking"].append(1e3 * (time.perf_counter() - t0))
+        for f, box in frames:
+            times["paper reference (whole frame)"].append(_least_ms(lambda: paper_reference(f.image)))
+            times["ours, whole frame"].append(_least_ms(lambda: detector.detect(f.image, f.expected_area_px)))
+            if box is not None:
+                times["ours, tracking"].append(_least_ms(lambda: detector.detect(f.image, f.expected_area_px,
+                                                                                 search_box=box)))
     finally:
         cv2.setNumThreads(threads_before)
     return {name: (float(np.median(t)), float(np.percentile(t, 99)), len(t)) for name, t in times.items()}
+
+
+def profile_steps(n: int = 300, seed: int = 1, top: int = 18) -> str:
+    """Where the time goes: cProfile of our whole-frame search and of tracking on speed_frames, one core, as
+    microseconds a frame per function (its own time: OpenCV calls by name, Python functions by line).
+    cProfile adds about a microsecond to every Python call, so Python-heavy steps read high."""
+    import cProfile
+    import pstats
+
+    frames = speed_frames(n, seed)
+    detector = PlatformDetector(DetectionConfig())
+    threads_before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    out = []
+    try:
+        for name, run in (("whole frame", lambda f, box: detector.detect(f.image, f.expected_area_px)),
+                          ("tracking", lambda f, box: detector.detect(f.image, f.expected_area_px, search_box=box))):
+            profiler = cProfile.Profile()
+            profiler.enable()
+            for f, box in frames:
+                if box is not None or name == "whole frame":
+                    run(f, box)
+            profiler.disable()
+            stats = pstats.Stats(profiler).stats
+            total = sum(tt for _, _, tt, _, _ in stats.values())
+            rows = sorted(((tt, nc, fn) for fn, (_, nc, tt, _, _) in stats.items()), reverse=True)[:top]
+            count = sum(box is not None or name == "whole frame" for _, box in frames)
+            out.append(f"{name}: {1e6 * total / count:.0f} us a frame under cProfile, {count} frames")
+            for tt, nc, (file, line, func) in rows:
+                where = func if file == "~" else f"{file.rsplit('/', 1)[-1]}:{line} {func}"
+                out.append(f"  {1e6 * tt / count:7.1f} us  {nc / count:5.1f} calls  {where}")
+    finally:
+        cv2.setNumThreads(threads_before)
+    return "\n".join(out)
 
 
 def _area_at_m(height_m: float) -> float:
@@ -277,11 +335,22 @@ def _area_at_m(height_m: float) -> float:
     return (f * PlatformConfig().size_m / height_m) ** 2
 
 
-if __name__ == "__main__":
-    print(format_table(bench_detection(int(sys.argv[1]) if len(sys.argv) > 1 else 600)))
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["--steps"]:
+        print(profile_steps())
+        return 0
+    print(format_table(bench_detection(int(args[0]) if args else 600)))
     print()
-    speed = bench_speed()
+    print(format_speed(bench_speed()))
+    return 0
+
+
+def format_speed(speed: dict) -> str:
     reference = speed["paper reference (whole frame)"][0]
-    for name, (median, p99, count) in speed.items():
-        print(f"{name:30s} median {median:5.2f} ms  p99 {p99:5.2f} ms  ({median / reference:4.2f} x the reference)  "
-              f"{count} frames")
+    return "\n".join(f"{name:30s} median {median:5.2f} ms  p99 {p99:5.2f} ms  ({median / reference:4.2f} x the reference)  "
+                     f"{count} frames" for name, (median, p99, count) in speed.items())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
