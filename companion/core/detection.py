@@ -46,6 +46,7 @@ Pure: no I/O, no clocks; a frame in, a ``Detection`` (or None) out.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, fields
 
@@ -59,7 +60,7 @@ CENTROIDS = ("diagonals", "moments")
 _MAX_HUE = 180  # OpenCV's 8-bit hue runs 0..179 (degrees / 2)
 _MASK_ON = 255
 _ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no faster than the whole frame
-_LEVELS, _LEVELS_INT = np.arange(256.0), np.arange(256)
+_LEVELS = np.arange(256.0)
 _SAMPLE_STEP = 4  # blobs are found on every 4th pixel of every 4th row (a 160 x 120 sample of a 640 x 480 frame)
 # A region of fewer pixels is searched at full resolution at once: finding its blobs on a sample first costs
 # about as much as it saves (measured with sitl_mock.lab.bench_detection's tracking boxes).
@@ -424,7 +425,7 @@ class PlatformDetector:
         if centroid is None:
             return None
         return Detection(
-            centroid_px=_shifted([centroid], offset)[0],
+            centroid_px=(centroid[0] + offset[0], centroid[1] + offset[1]),
             corners_px=_shifted(corners, offset),
             area_px=area,
             confidence=shape_score * _area_agreement(area, expected_area_px, c),
@@ -448,7 +449,7 @@ class PlatformDetector:
         too_large = expected_area_px is not None and area > expected_area_px
         agreement = _area_agreement(area, expected_area_px, c) if too_large else 1.0
         return Detection(
-            centroid_px=_shifted([centroid], offset)[0],
+            centroid_px=(centroid[0] + offset[0], centroid[1] + offset[1]),
             corners_px=_shifted(box, offset),
             area_px=area,
             confidence=min(solidity, 1.0) * agreement * c.clipped_confidence_scale,
@@ -461,13 +462,13 @@ class PlatformDetector:
 # ---- quadrilateral fitting ------------------------------------------------
 
 
-def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
     """Published-code route: outline of the re-thresholded blurred mask, approxPolyDP to 4, sides refined."""
     _, binary = cv2.threshold(blurred, _MASK_ON // 2, _MASK_ON, cv2.THRESH_BINARY)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
-    outline = max(contours, key=cv2.contourArea)
+    outline = contours[0] if len(contours) == 1 else max(contours, key=cv2.contourArea)
     approx = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
     if len(approx) != 4:
         return None
@@ -475,7 +476,7 @@ def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> np.ndarray | Non
     return _refine_sides(approx.reshape(4, 2), outline.reshape(-1, 2), c, outward_px=0.5)
 
 
-def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
     """Paper route: Canny edges, HoughLinesP segments grouped into four sides, adjacent sides intersected.
 
     Grouping: each segment's outward normal (pointing away from the blob's
@@ -524,7 +525,7 @@ def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> 
     corners = _intersect_adjacent(lines)
     if corners is None:
         return None
-    corners += centre
+    corners = _shifted(corners, (float(centre[0]), float(centre[1])))
     return _refine_sides(corners, _subpixel_edge_points(blurred, edges), c, outward_px=0.0)
 
 
@@ -555,7 +556,7 @@ def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.column_stack((xs + offset * du, ys + offset * dv))
 
 
-def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
+def _refine_sides(corners, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> list[tuple[float, float]] | None:
     """Re-fit each side to the boundary points (N x 2) along it (trimmed at the rounded corners), move it
     outward_px away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the
     major axis of its points' scatter, in closed form for 2 x 2).
@@ -563,7 +564,7 @@ def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig,
     One matrix product gives every point's position along each side (0..1 between its corners, less 0.5)
     and its distance across it, and one more the moments of each side's points; the 4-vector arithmetic is
     in plain floats (numpy's per-call cost is most of the time on arrays this small)."""
-    q = corners.tolist()
+    q = _pairs(corners)
     cu, cv = sum(u for u, _ in q) / 4.0, sum(v for _, v in q) / 4.0
     along_rows, across_rows = [], []
     for (u0, v0), (u1, v1) in zip(q, q[1:] + q[:1]):
@@ -618,7 +619,7 @@ def _tls_lines_h(points_h: np.ndarray, weights: np.ndarray) -> list[tuple[float,
     return lines
 
 
-def _intersect_adjacent(lines) -> np.ndarray | None:
+def _intersect_adjacent(lines) -> list[tuple[float, float]] | None:
     """Corner i = side i x side i+1 (sides in order around the polygon); None if two are near parallel."""
     corners = []
     for i in range(4):
@@ -626,25 +627,25 @@ def _intersect_adjacent(lines) -> np.ndarray | None:
         if abs(w) < 1e-6:
             return None
         corners.append((x / w, y / w))
-    return np.array(corners)
+    return corners
 
 
 # ---- quadrilateral geometry -------------------------------------------------
 
 
-def order_clockwise(corners: np.ndarray) -> np.ndarray:
+def order_clockwise(corners) -> list[tuple[float, float]]:
     """Clockwise on screen (v points down, so that is increasing atan2(v, u)), from the smallest u + v."""
-    pts = [(float(u), float(v)) for u, v in np.asarray(corners).tolist()]
+    pts = _pairs(corners)
     cu, cv = sum(u for u, _ in pts) / len(pts), sum(v for _, v in pts) / len(pts)
     pts.sort(key=lambda q: math.atan2(q[1] - cv, q[0] - cu))
     first = min(range(len(pts)), key=lambda i: pts[i][0] + pts[i][1])
-    return np.array(pts[first:] + pts[:first])
+    return pts[first:] + pts[:first]
 
 
-def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> float | None:
+def _shape_score(corners: list[tuple[float, float]], area_px: float, c: DetectionConfig) -> float | None:
     """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one (plain floats: four
     points are far cheaper in Python than in numpy)."""
-    pts = corners.tolist()
+    pts = corners
     edges = [(pts[(i + 1) % 4][0] - pts[i][0], pts[(i + 1) % 4][1] - pts[i][1]) for i in range(4)]
     turns = [edges[i][0] * edges[(i + 1) % 4][1] - edges[i][1] * edges[(i + 1) % 4][0] for i in range(4)]
     if c.require_convex and not (all(t > 0.0 for t in turns) or all(t < 0.0 for t in turns)):
@@ -663,15 +664,14 @@ def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> flo
     return fill / side_ratio
 
 
-def polygon_area(poly: np.ndarray) -> float:
-    """The shoelace formula."""
-    pts = np.asarray(poly, float).tolist()
+def polygon_area(poly) -> float:
+    """The shoelace formula, for an N x 2 array or a list of pairs."""
+    pts = _pairs(poly)
     return 0.5 * abs(sum(u0 * v1 - u1 * v0 for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1])))
 
 
-def _polygon_centroid(poly: np.ndarray) -> np.ndarray | None:
+def _polygon_centroid(pts: list[tuple[float, float]]) -> tuple[float, float] | None:
     """First-order moment of area over area (Algorithm 1, step 9), by the shoelace formula."""
-    pts = np.asarray(poly, float).tolist()
     twice_area = cu = cv = 0.0
     for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1]):
         cross = u0 * v1 - u1 * v0
@@ -680,16 +680,16 @@ def _polygon_centroid(poly: np.ndarray) -> np.ndarray | None:
         cv += (v0 + v1) * cross
     if abs(twice_area) < 1e-9:
         return None
-    return np.array([cu, cv]) / (3.0 * twice_area)
+    return cu / (3.0 * twice_area), cv / (3.0 * twice_area)
 
 
-def _diagonal_crossing(corners: np.ndarray) -> np.ndarray | None:
+def _diagonal_crossing(corners: list[tuple[float, float]]) -> tuple[float, float] | None:
     """Where corner 0-2 meets corner 1-3: the projection of a planar square's centre under any perspective."""
-    h = [(p[0], p[1], 1.0) for p in corners]
+    h = [(u, v, 1.0) for u, v in corners]
     x, y, w = _cross3(_cross3(h[0], h[2]), _cross3(h[1], h[3]))
     if abs(w) < 1e-9:
         return None
-    return np.array([x / w, y / w])
+    return x / w, y / w
 
 
 def _area_agreement(area_px: float, expected_area_px: float | None, c: DetectionConfig) -> float:
@@ -743,30 +743,36 @@ def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
     (median_high - median_low) / median_high, which stays small when a
     saturated top is split in its own noise.
     """
-    below = np.empty(257)                       # below[k]: how many values are under level k
-    below[0] = 0.0
-    cum = np.cumsum(counts, dtype=float, out=below[1:])
-    total = float(cum[-1])
+    cum_levels = np.cumsum(counts, dtype=float)
+    total = float(cum_levels[-1])
     if not total > 0.0:
         return 255, 0.0, 0.0
     # Between-class variance times total^4 (the same argmax): (mean_all w - mean_low-sum)^2 / (w (1 - w)).
     level_sum = np.cumsum(counts * _LEVELS)
-    gap = float(level_sum[-1]) * cum - level_sum * total
-    t = int(np.argmax(gap * gap / np.maximum(cum * (total - cum), 1.0)))   # 0 where a class is empty
-    n_low = float(cum[t])
+    gap = float(level_sum[-1]) * cum_levels - level_sum * total
+    t = int(np.argmax(gap * gap / np.maximum(cum_levels * (total - cum_levels), 1.0)))   # 0 where a class is empty
+    cum = cum_levels.tolist()             # the rest in plain floats (exact: counts are integers)
+    n_low = cum[t]
     if not 0.0 < n_low < total:
         return 255, 0.0, 0.0  # a single value: nothing to split
-    halves = (0.5 * n_low, 0.5 * (total - n_low))
+    half_low, half_high = 0.5 * n_low, 0.5 * (total - n_low)
     # A class's median: the first level with half of it at or under it.
-    medians = (int(np.searchsorted(cum, halves[0])), int(np.searchsorted(cum, n_low + halves[1])))
-    # Its MAD: the least d with half of it within d of the median; both classes at once (no sort).
-    m = np.array(medians)[:, None]
-    within = (below[np.minimum(m + _LEVELS_INT + 1, ((t + 1,), (256,)))]
-              - below[np.maximum(m - _LEVELS_INT, ((0,), (t + 1,)))])
-    mad_low, mad_high = float(np.searchsorted(within[0], halves[0])), float(np.searchsorted(within[1], halves[1]))
-    spread = medians[1] - medians[0]
+    median_low, median_high = bisect.bisect_left(cum, half_low), bisect.bisect_left(cum, n_low + half_high)
+    mad_low, mad_high = _mad(cum, median_low, 0, t, half_low), _mad(cum, median_high, t + 1, 255, half_high)
+    spread = median_high - median_low
     # Integer levels: a MAD of 0 means "under one level", not "exact".
-    return t, spread / max(0.5 * (mad_low + mad_high), 0.5), spread / max(medians[1], 1.0)
+    return t, spread / max(0.5 * (mad_low + mad_high), 0.5), spread / max(median_high, 1.0)
+
+
+def _mad(cum: list[float], median: int, lo: int, hi: int, half: float) -> int:
+    """The median absolute deviation of the class of levels lo..hi (inclusive) of a cumulative histogram: the
+    least d with half the class within d of its median (as many steps as the MAD, which is small)."""
+    d = 0
+    while True:
+        a, b = max(median - d, lo), min(median + d, hi)
+        if cum[b] - (cum[a - 1] if a > 0 else 0.0) >= half:
+            return d
+        d += 1
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
@@ -780,7 +786,13 @@ def _preference(d: Detection, expected_area_px: float | None) -> tuple[bool, flo
     return not d.clipped, d.area_px if expected_area_px is None else d.confidence
 
 
+def _pairs(points) -> list[tuple[float, float]]:
+    """An N x 2 array or a sequence of pairs as a list of (u, v) plain floats: numpy's per-call cost is most of
+    the time on a handful of points."""
+    return [(float(u), float(v)) for u, v in (points.tolist() if isinstance(points, np.ndarray) else points)]
+
+
 def _shifted(points, offset: tuple[float, float]) -> tuple[tuple[float, float], ...]:
-    """Points (an N x 2 array or pairs) moved by offset (u, v), as plain floats."""
+    """Points (an N x 2 array or pairs) moved by offset (u, v)."""
     ou, ov = offset
-    return tuple((float(u) + ou, float(v) + ov) for u, v in (points.tolist() if isinstance(points, np.ndarray) else points))
+    return tuple((u + ou, v + ov) for u, v in _pairs(points))
