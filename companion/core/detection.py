@@ -65,6 +65,7 @@ _SAMPLE_STEP = 4  # blobs are found on every 4th pixel of every 4th row (a 160 x
 # A region of fewer pixels is searched at full resolution at once: finding its blobs on a sample first costs
 # about as much as it saves (measured with sitl_mock.lab.bench_detection's tracking boxes).
 _SAMPLE_MIN_PX = 20_000
+_MAX_CUT_POINTS = 4  # a merged blob is cut between each pair of its deepest concave points, at most this many
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,18 @@ class DetectionConfig:
     area_tolerance: float = 2.0  # with an expected area: keep expected / tol <= area <= expected * tol
     border_margin_px: int = 2
     clipped_confidence_scale: float = 0.3
+    # A red thing touching the deck in the image (a tarp of its red) joins it into one blob. A whole blob that
+    # gives no deck, or one less confident than separate_below_confidence, is cut between its deepest concave
+    # points (at least separate_min_depth of the blob's size deep) and each piece tried as the deck; the most
+    # confident piece replaces the blob's own result if at least separate_min_confidence. A deck the cut
+    # truncates (a corner of it lies over the other thing: the cut follows that thing's edge) is lopsided
+    # and of too little area, so less confident: measured on rendered merges, pieces above 0.75 were within
+    # 5 px of the deck's centre at 3-5 m and those below within 11 px; the blob then gives what it gave,
+    # usually nothing.
+    separate_merged: bool = True
+    separate_below_confidence: float = 0.5
+    separate_min_confidence: float = 0.75
+    separate_min_depth: float = 0.03
     # Search near the last detection first: a box around it, grown by this share of its size (and twice that
     # after each frame without a detection) and at least roi_margin_px; off: every frame searched whole.
     track_roi: bool = True
@@ -164,6 +177,9 @@ class DetectionConfig:
             raise ValueError(f"area_tolerance: must be a ratio > 1, got {self.area_tolerance}")
         _check_range("border_margin_px", self.border_margin_px, 0, 100)
         _check_range("clipped_confidence_scale", self.clipped_confidence_scale, 0.0, 1.0)
+        _check_range("separate_below_confidence", self.separate_below_confidence, 0.0, 1.0)
+        _check_range("separate_min_confidence", self.separate_min_confidence, 0.0, 1.0)
+        _check_range("separate_min_depth", self.separate_min_depth, 0.01, 0.5)
 
 
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
@@ -398,6 +414,60 @@ class PlatformDetector:
                 detection = self._clipped(mask, part, area, offset, expected_area_px)
             else:
                 detection = self._whole(mask, area, offset, expected_area_px)
+                if c.separate_merged and (detection is None or detection.confidence < c.separate_below_confidence):
+                    piece = max(self._pieces(mask, part, offset, width, height, expected_area_px),
+                                key=lambda d: d.confidence, default=None)
+                    if piece is not None and piece.confidence >= c.separate_min_confidence:
+                        detection = piece
+            if detection is not None:
+                yield detection
+
+    def _pieces(self, mask, part, offset, width, height, expected_area_px):
+        """Deck detections among the pieces of a whole blob cut between each pair of its deepest concave
+        points A, B. Where a deck and a red thing touching it meet, their outlines cross at two such points.
+        With the deck's side flush against the thing, the cut A-B is that side; with a corner of the deck
+        over the thing, the deck's two sides from A and B run on inside the blob to that corner C, where
+        their lines meet: the cut A-C-B. Each arc of the outline between A and B gives its own C (from its
+        own edges at A and B), and the pieces of every cut are tried."""
+        c = self.config
+        poly = cv2.approxPolyDP(part, max(2.0, 0.01 * cv2.arcLength(part, True)), True)
+        try:
+            defects = cv2.convexityDefects(poly, cv2.convexHull(poly, returnPoints=False))
+        except cv2.error:                         # a self-touching outline: OpenCV refuses its hull's order
+            return
+        if defects is None:
+            return
+        defects = defects.reshape(-1, 4)          # start, end, farthest point (indices into poly), depth
+        _, _, w, h = cv2.boundingRect(part)
+        depth_px = defects[:, 3] / 256.0          # fixed point, 8 fractional bits
+        deep = np.flatnonzero(depth_px >= c.separate_min_depth * max(w, h))
+        corners = sorted(int(k) for k in defects[deep[np.argsort(-depth_px[deep])][:_MAX_CUT_POINTS], 2])
+        pts = _pairs(poly.reshape(-1, 2))
+        n = len(pts)
+        for i in range(len(corners)):
+            for j in range(i + 1, len(corners)):
+                ia, ib = corners[i], corners[j]
+                a, b = pts[ia], pts[ib]
+                cuts = [[a, b]]
+                # The arc from A forwards to B, and the one from B forwards to A (around the end).
+                for a_along, b_along in ((pts[(ia + 1) % n], pts[ib - 1]), (pts[ia - 1], pts[(ib + 1) % n])):
+                    corner = _meet_beyond(a, a_along, b, b_along)
+                    if corner is not None:
+                        cuts.append([a, corner, b])
+                for cut_line in cuts:
+                    yield from self._whole_pieces(_cut(mask, cut_line), offset, width, height, expected_area_px)
+
+    def _whole_pieces(self, cut, offset, width, height, expected_area_px):
+        c = self.config
+        pieces, _ = cv2.findContours(cut, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if len(pieces) < 2:
+            return
+        for piece in pieces:
+            if cv2.contourArea(piece) < c.min_area_px:
+                continue
+            mask = np.zeros_like(cut)
+            cv2.drawContours(mask, [piece], 0, _MASK_ON, cv2.FILLED)
+            detection = self._whole(mask, float(cv2.countNonZero(mask)), offset, expected_area_px)
             if detection is not None:
                 yield detection
 
@@ -773,6 +843,33 @@ def _mad(cum: list[float], median: int, lo: int, hi: int, half: float) -> int:
         if cum[b] - (cum[a - 1] if a > 0 else 0.0) >= half:
             return d
         d += 1
+
+
+def _meet_beyond(a, a_along, b, b_along) -> tuple[float, float] | None:
+    """Where the line from a_along through a, carried on beyond a, meets the one from b_along through b carried
+    on beyond b; None if they are near parallel or meet behind either point."""
+    du, dv = a[0] - a_along[0], a[1] - a_along[1]
+    eu, ev = b[0] - b_along[0], b[1] - b_along[1]
+    det = du * ev - dv * eu
+    if abs(det) < 1e-6 * math.hypot(du, dv) * math.hypot(eu, ev):
+        return None
+    wu, wv = b[0] - a[0], b[1] - a[1]
+    s, t = (wu * ev - wv * eu) / det, (wu * dv - wv * du) / det    # a + s d = b + t e
+    return (a[0] + s * du, a[1] + s * dv) if s > 0.0 and t > 0.0 else None
+
+
+def _cut(mask: np.ndarray, polyline: list[tuple[float, float]]) -> np.ndarray:
+    """The mask with the polyline cleared, 4-connected (no 8-connected path crosses it) and carried on two
+    pixels past its ends, so that the pieces on either side come apart."""
+    (u0, v0), (u1, v1) = polyline[0], polyline[1]
+    (w0, x0), (w1, x1) = polyline[-1], polyline[-2]
+    first, last = math.hypot(u0 - u1, v0 - v1), math.hypot(w0 - w1, x0 - x1)
+    ends = [(u0 + 2.0 * (u0 - u1) / max(first, 1e-9), v0 + 2.0 * (v0 - v1) / max(first, 1e-9))]
+    ends += polyline[1:-1]
+    ends += [(w0 + 2.0 * (w0 - w1) / max(last, 1e-9), x0 + 2.0 * (x0 - x1) / max(last, 1e-9))]
+    cut = mask.copy()
+    cv2.polylines(cut, [np.round(np.array(ends)).astype(np.int32).reshape(-1, 1, 2)], False, 0, 1, cv2.LINE_4)
+    return cut
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
