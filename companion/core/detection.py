@@ -119,14 +119,13 @@ class DetectionConfig:
     # A red thing touching the deck in the image (a tarp of its red) joins it into one blob. A whole blob that
     # gives no deck, or one less confident than separate_below_confidence, is cut between its deepest concave
     # points (at least separate_min_depth of the blob's size deep) and each piece tried as the deck; the most
-    # confident piece replaces the blob's own result if at least separate_min_confidence. A deck the cut
-    # truncates (a corner of it lies over the other thing: the cut follows that thing's edge) is lopsided
-    # and of too little area, so less confident: measured on rendered merges, pieces above 0.75 were within
-    # 5 px of the deck's centre at 3-5 m and those below within 11 px; the blob then gives what it gave,
-    # usually nothing.
+    # confident piece replaces the blob's own result if at least separate_min_confidence. A deck a cut
+    # truncates is lopsided and of too little area, so less confident: on rendered merges (1 m deck, 2 m and
+    # 1 x 2 m tarps of its red, 3-5 m), pieces of 0.6 or more were within 7 px of the deck's centre, one of
+    # 0.53 was 11 px off; below the bar the blob gives what it gave, usually nothing.
     separate_merged: bool = True
     separate_below_confidence: float = 0.5
-    separate_min_confidence: float = 0.75
+    separate_min_confidence: float = 0.6
     separate_min_depth: float = 0.03
     # Search near the last detection first: a box around it, grown by this share of its size (and twice that
     # after each frame without a detection) and at least roi_margin_px; off: every frame searched whole.
