@@ -175,6 +175,39 @@ def test_expected_area_picks_deck_over_red_tarp(method):
     assert error_px(detector.detect(img), truth) > 50.0  # blind, the larger square wins
 
 
+def _deck_beside_tarp(size_m, aspect, turn_rad, gap_m, height_m):
+    """A frame of the deck with a tarp of its red on the ground to its right, gap_m from its side (negative:
+    reaching under it), turned turn_rad from the deck; and the deck centre's true pixel."""
+    right = np.array([-math.sin(DECK.yaw), math.cos(DECK.yaw)])
+    centre = np.array([DECK.north, DECK.east]) + right * (0.5 + gap_m + size_m * aspect / 2)
+    tarp = GroundDistractor(float(centre[0]), float(centre[1]), size_m=size_m, yaw_rad=DECK.yaw + turn_rad,
+                            color_bgr=DECK_BGR, aspect=aspect)
+    return render_and_truth(DownwardCamera(CameraConfig(distractor=tarp), seed=5), above_deck(height_m), 0.0, 0.0, 0.0)
+
+
+# Measured (3 and 5 m): 0.3-3.9 px with the cut, none without it.
+@pytest.mark.parametrize("size_m, aspect, turn_rad, gap_m", [(2.0, 1.0, 0.0, 0.0), (2.0, 1.0, 0.3, 0.1),
+                                                             (1.0, 2.0, 0.3, 0.0), (1.0, 2.0, 0.3, -0.1)])
+@pytest.mark.parametrize("height_m", [3.0, 5.0])
+def test_a_deck_joined_to_a_tarp_of_its_red_is_cut_from_it(size_m, aspect, turn_rad, gap_m, height_m):
+    img, truth = _deck_beside_tarp(size_m, aspect, turn_rad, gap_m, height_m)
+    area = expected_area_px(height_m)
+    assert PlatformDetector(DetectionConfig(separate_merged=False)).detect(img, expected_area_px=area) is None
+    found = PlatformDetector().detect(img, expected_area_px=area)
+    assert found is not None and not found.clipped
+    assert error_px(found, truth) < 6.0
+
+
+@pytest.mark.parametrize("size_m, aspect, turn_rad, gap_m", [(2.0, 1.0, 0.0, -0.2), (2.0, 1.0, 0.3, -0.2),
+                                                             (1.0, 2.0, 0.0, 0.0)])
+def test_a_deck_that_cannot_be_cut_from_a_tarp_gives_no_centre_rather_than_a_wrong_one(size_m, aspect, turn_rad,
+                                                                                          gap_m):
+    # The tarp reaches far under the deck, or lies flush with it: no cut leaves a confident deck.
+    img, truth = _deck_beside_tarp(size_m, aspect, turn_rad, gap_m, 3.0)
+    found = PlatformDetector().detect(img, expected_area_px=expected_area_px(3.0))
+    assert found is None or error_px(found, truth) < 6.0
+
+
 @pytest.mark.parametrize(
     "draw",
     [
@@ -209,6 +242,8 @@ def test_non_square_red_shapes_rejected(grass_cam, draw, method):
         ({"max_side_ratio": 0.5}, "max_side_ratio"),
         ({"min_area_px": 2.5}, "min_area_px"),
         ({"require_convex": 1}, "require_convex"),
+        ({"separate_min_confidence": 1.5}, "separate_min_confidence"),
+        ({"separate_min_depth": 0.0}, "separate_min_depth"),
     ],
 )
 def test_config_validation_names_the_field(kwargs, field):
