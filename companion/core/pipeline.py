@@ -232,13 +232,17 @@ def _deck_turn_rad(detection: Detection) -> float:
 def _next_search_box(config: DetectionConfig, detection: Detection | None,
                      box: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
     """Around a whole detection, grown by roi_grow of its size; after a miss the last box twice as large
-    (the detector searches the whole frame when the box does not help); after a clipped one, none."""
+    (the detector searches the whole frame when the box does not help), until it is larger than any frame
+    (doubling on would overflow to inf after some 1000 misses); after a clipped one, none."""
     if detection is not None and not detection.clipped:
         return box_around(detection, config.roi_grow, config.roi_margin_px)
     if detection is None and box is not None:
         cu, cv, hu, hv = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, box[2] - box[0], box[3] - box[1]
-        return cu - hu, cv - hv, cu + hu, cv + hv
+        return (cu - hu, cv - hv, cu + hu, cv + hv) if max(hu, hv) < _MAX_SEARCH_BOX_PX else None
     return None
+
+
+_MAX_SEARCH_BOX_PX = 1e5
 
 
 def _limit(fwd: float, right: float, v_max: float) -> tuple[float, float]:
