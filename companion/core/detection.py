@@ -406,9 +406,7 @@ class PlatformDetector:
             )
             if all(touches) or cv2.contourArea(part) < c.min_area_px:
                 continue
-            mask = np.zeros_like(top)
-            cv2.drawContours(mask, [part], 0, _MASK_ON, cv2.FILLED)
-            area = float(cv2.countNonZero(mask))
+            mask, area = _filled(top, part)
             if any(touches):
                 detection = self._clipped(mask, part, area, offset, expected_area_px)
             else:
@@ -464,9 +462,7 @@ class PlatformDetector:
         for piece in pieces:
             if cv2.contourArea(piece) < c.min_area_px:
                 continue
-            mask = np.zeros_like(cut)
-            cv2.drawContours(mask, [piece], 0, _MASK_ON, cv2.FILLED)
-            detection = self._whole(mask, float(cv2.countNonZero(mask)), offset, expected_area_px)
+            detection = self._whole(*_filled(cut, piece), offset, expected_area_px)
             if detection is not None:
                 yield detection
 
@@ -855,6 +851,13 @@ def _meet_beyond(a, a_along, b, b_along) -> tuple[float, float] | None:
     wu, wv = b[0] - a[0], b[1] - a[1]
     s, t = (wu * ev - wv * eu) / det, (wu * dv - wv * du) / det    # a + s d = b + t e
     return (a[0] + s * du, a[1] + s * dv) if s > 0.0 and t > 0.0 else None
+
+
+def _filled(like: np.ndarray, outline: np.ndarray) -> tuple[np.ndarray, float]:
+    """A mask the size of like with the outline filled (holes and all), and its pixel count."""
+    mask = np.zeros_like(like)
+    cv2.drawContours(mask, [outline], 0, _MASK_ON, cv2.FILLED)
+    return mask, float(cv2.countNonZero(mask))
 
 
 def _cut(mask: np.ndarray, polyline: list[tuple[float, float]]) -> np.ndarray:
