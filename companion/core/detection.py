@@ -42,6 +42,19 @@ the landing point. The split is Otsu's threshold on the blob's value
 histogram, applied only if the two classes are well separated: a fixed ratio
 to the brightest level fails once the top saturates in bright light.
 
+Speed: red blobs are found on a sample of every 4th pixel of every 4th row
+(the whole frame, or a search box around the last detection when that is
+large), and only the box around each is converted and examined at full
+resolution. The per-blob steps work on plain floats and single matrix
+products where numpy's per-call cost would dominate (a deck's outline has a
+few hundred points, its quadrilateral four).
+
+A red thing touching the deck in the image (a tarp of the deck's red) joins
+it into one blob that is no square. Such a blob is cut between its deepest
+concave points, straight or along the deck's sides carried on to their hidden
+corner, and a confident square piece taken as the deck (``separate_merged``);
+a blob that cannot be cut so gives no deck rather than a wrong one.
+
 Pure: no I/O, no clocks; a frame in, a ``Detection`` (or None) out.
 """
 from __future__ import annotations
