@@ -16,6 +16,7 @@ the latter also with the expected deck area the caller would pass.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -348,8 +349,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def format_speed(speed: dict) -> str:
     reference = speed["paper reference (whole frame)"][0]
-    return "\n".join(f"{name:30s} median {median:5.2f} ms  p99 {p99:5.2f} ms  ({median / reference:4.2f} x the reference)  "
-                     f"{count} frames" for name, (median, p99, count) in speed.items())
+    rows = [f"{name:30s} median {median:5.2f} ms  p99 {p99:5.2f} ms  ({median / reference:4.2f} x the reference)  "
+            f"{count} frames" for name, (median, p99, count) in speed.items()]
+    load = os.getloadavg()
+    rows.append(f"one OpenCV thread, least of {_TIMING_REPEATS} runs a frame; load average "
+                f"{load[0]:.1f} {load[1]:.1f} {load[2]:.1f} on {os.cpu_count()} cores")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":
