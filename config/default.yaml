@@ -13,6 +13,7 @@ detection:                      # section 3.2, measured in sitl_mock.lab.bench_d
   centroid: diagonals           # (differs) the diagonals' crossing: the true image of the deck centre under perspective
   split_shaded_sides: true      # (differs) drop the darker box sides joined to the top in oblique views
   track_roi: true               # (differs) search near the last detection first (sitl_mock.lab.bench_detection)
+  separate_merged: true         # (differs) a deck joined in the image to a red tarp is cut from it (bench_markers tarps)
 height:
   source: fused                 # (differs) tilt-corrected rangefinder, aware of the deck's edge
   platform_height_m: 0.5

@@ -13,6 +13,7 @@ detection:                      # section 3.2, Algorithm 1: HSV mask, blur, Cann
   centroid: moments             # first-order moment of area (biased under perspective)
   split_shaded_sides: false     # the paper's mask keeps every red pixel, box sides included
   track_roi: false              # every frame searched whole, as Algorithm 1 does
+  separate_merged: false        # a red thing touching the deck is part of its blob, as Algorithm 1 has it
 height:
   source: rangefinder           # section 3.2: Z is known beforehand (the AR.Drone's sonar altitude)
   platform_height_m: 0.5
