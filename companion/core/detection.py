@@ -42,10 +42,24 @@ the landing point. The split is Otsu's threshold on the blob's value
 histogram, applied only if the two classes are well separated: a fixed ratio
 to the brightest level fails once the top saturates in bright light.
 
+Speed: red blobs are found on a sample of every 4th pixel of every 4th row
+(the whole frame, or a search box around the last detection when that is
+large), and only the box around each is converted and examined at full
+resolution. The per-blob steps work on plain floats and single matrix
+products where numpy's per-call cost would dominate (a deck's outline has a
+few hundred points, its quadrilateral four).
+
+A red thing touching the deck in the image (a tarp of the deck's red) joins
+it into one blob that is no square. Such a blob is cut between its deepest
+concave points, straight or along the deck's sides carried on to their hidden
+corner, and a confident square piece taken as the deck (``separate_merged``);
+a blob that cannot be cut so gives no deck rather than a wrong one.
+
 Pure: no I/O, no clocks; a frame in, a ``Detection`` (or None) out.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, fields
 
@@ -59,6 +73,12 @@ CENTROIDS = ("diagonals", "moments")
 _MAX_HUE = 180  # OpenCV's 8-bit hue runs 0..179 (degrees / 2)
 _MASK_ON = 255
 _ROI_WORTH_SHARE = 0.6  # a search box larger than this share of the frame is no faster than the whole frame
+_LEVELS = np.arange(256.0)
+_SAMPLE_STEP = 4  # blobs are found on every 4th pixel of every 4th row (a 160 x 120 sample of a 640 x 480 frame)
+# A region of fewer pixels is searched at full resolution at once: finding its blobs on a sample first costs
+# about as much as it saves (measured with sitl_mock.lab.bench_detection's tracking boxes).
+_SAMPLE_MIN_PX = 20_000
+_MAX_CUT_POINTS = 4  # a merged blob is cut between each pair of its deepest concave points, at most this many
 
 
 @dataclass(frozen=True)
@@ -109,6 +129,17 @@ class DetectionConfig:
     area_tolerance: float = 2.0  # with an expected area: keep expected / tol <= area <= expected * tol
     border_margin_px: int = 2
     clipped_confidence_scale: float = 0.3
+    # A red thing touching the deck in the image (a tarp of its red) joins it into one blob. A whole blob that
+    # gives no deck, or one less confident than separate_below_confidence, is cut between its deepest concave
+    # points (at least separate_min_depth of the blob's size deep) and each piece tried as the deck; the most
+    # confident piece replaces the blob's own result if at least separate_min_confidence. A deck a cut
+    # truncates is lopsided and of too little area, so less confident: on rendered merges (1 m deck, 2 m and
+    # 1 x 2 m tarps of its red, 3-5 m), pieces of 0.6 or more were within 7 px of the deck's centre, one of
+    # 0.53 was 11 px off; below the bar the blob gives what it gave, usually nothing.
+    separate_merged: bool = True
+    separate_below_confidence: float = 0.5
+    separate_min_confidence: float = 0.6
+    separate_min_depth: float = 0.03
     # Search near the last detection first: a box around it, grown by this share of its size (and twice that
     # after each frame without a detection) and at least roi_margin_px; off: every frame searched whole.
     track_roi: bool = True
@@ -158,6 +189,9 @@ class DetectionConfig:
             raise ValueError(f"area_tolerance: must be a ratio > 1, got {self.area_tolerance}")
         _check_range("border_margin_px", self.border_margin_px, 0, 100)
         _check_range("clipped_confidence_scale", self.clipped_confidence_scale, 0.0, 1.0)
+        _check_range("separate_below_confidence", self.separate_below_confidence, 0.0, 1.0)
+        _check_range("separate_min_confidence", self.separate_min_confidence, 0.0, 1.0)
+        _check_range("separate_min_depth", self.separate_min_depth, 0.01, 0.5)
 
 
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
@@ -246,16 +280,18 @@ class PlatformDetector:
         """The deck in the frame, or None; never raises on a frame it cannot use (wrong shape, dtype, content).
 
         search_box (u0, v0, u1, v1): where the deck is expected (around the last detection); searched first,
-        and the whole frame only if the deck is not found whole inside it. The whole frame is searched on a
-        half-size mask first, and only the blobs it finds at full resolution."""
+        and the whole frame only if the deck is not found whole inside it. Either is searched in two steps:
+        red blobs are found on a sample of every _SAMPLE_STEP-th pixel of every _SAMPLE_STEP-th row, and
+        each is then examined at full resolution in a box around it."""
         if not is_bgr8(bgr_frame) or (expected_area_px is not None and not expected_area_px > 0.0):
             return None
-        box = worthwhile_box(search_box, bgr_frame.shape[1], bgr_frame.shape[0], min_side_px=8)
+        height, width = bgr_frame.shape[:2]
+        box = worthwhile_box(search_box, width, height, min_side_px=8)
         if box is not None:
-            found = self._search(bgr_frame, box, expected_area_px)
+            found = self._best_in(bgr_frame, box, expected_area_px)
             if found is not None:
                 return found
-        return self._acquire(bgr_frame, expected_area_px)
+        return self._best_in(bgr_frame, (0, 0, width, height), expected_area_px)
 
     def red_mask(self, bgr: np.ndarray) -> np.ndarray:
         return self._red(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))
@@ -264,32 +300,52 @@ class PlatformDetector:
         """Algorithm 1's colour threshold: red wraps around hue 0."""
         return cv2.bitwise_or(*(cv2.inRange(hsv, lo, hi) for lo, hi in self._hue_ranges))
 
-    def _acquire(self, bgr: np.ndarray, expected_area_px: float | None) -> Detection | None:
-        """The whole frame: red blobs found on a half-size mask, each then examined at full resolution."""
-        height, width = bgr.shape[:2]
-        small = cv2.resize(bgr, (width // 2, height // 2), interpolation=cv2.INTER_NEAREST)
-        blobs, _ = cv2.findContours(self.red_mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        areas = [cv2.contourArea(b) for b in blobs]
+    def _best_in(self, bgr: np.ndarray, region: tuple[int, int, int, int],
+                 expected_area_px: float | None) -> Detection | None:
         best, best_key = None, None
-        for i in sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: self.config.max_blobs]:
-            if 4.0 * areas[i] < self.config.min_area_px:
-                break
-            x, y, w, h = cv2.boundingRect(blobs[i])
-            pad = self._pad_px + 4
-            box = (max(2 * x - pad, 0), max(2 * y - pad, 0), min(2 * (x + w) + pad, width), min(2 * (y + h) + pad, height))
+        for box in self._blob_boxes(bgr, region):
             found = self._search(bgr, box, expected_area_px)
             key = None if found is None else _preference(found, expected_area_px)
             if key is not None and (best_key is None or key > best_key):
                 best, best_key = found, key
         return best
 
+    def _blob_boxes(self, bgr: np.ndarray, region: tuple[int, int, int, int]) -> list[tuple[int, int, int, int]]:
+        """Full-resolution boxes (u0, v0, u1, v1) around the largest red blobs of the region (u0, v0, u1, v1),
+        found on its sample of every s-th pixel of every s-th row (s = _SAMPLE_STEP): sample (x, y) is pixel
+        (u0 + s x, v0 + s y), so a blob's pixels lie within s - 1 of its samples' bounding box. A blob on a
+        side of the region that is not the image's border is left out: it goes on outside the region. A small
+        region (under _SAMPLE_MIN_PX) is one box itself."""
+        u0, v0, u1, v1 = region
+        s, c = _SAMPLE_STEP, self.config
+        cols, rows = (u1 - u0) // s, (v1 - v0) // s
+        if (u1 - u0) * (v1 - v0) < _SAMPLE_MIN_PX or cols < 2 or rows < 2:
+            return [region]
+        height, width = bgr.shape[:2]
+        # INTER_NEAREST at an exact integer ratio takes source pixel s * x, a sample without averaging.
+        sample = cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
+        blobs, _ = cv2.findContours(self.red_mask(sample), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        areas = [cv2.contourArea(b) for b in blobs]
+        cut_sides = (u0 > 0, v0 > 0, u1 < width, v1 < height)
+        pad = s + self._pad_px
+        boxes = []
+        for i in sorted(range(len(blobs)), key=areas.__getitem__, reverse=True)[: c.max_blobs]:
+            x, y, w, h = cv2.boundingRect(blobs[i])
+            at_side = (x <= 0, y <= 0, x + w >= cols, y + h >= rows)
+            # The samples' box times s * s bounds the blob's pixel count from above (its area is not monotone
+            # in the contour's, so every one of the largest is looked at).
+            if s * s * w * h < c.min_area_px or any(cut and at for cut, at in zip(cut_sides, at_side)):
+                continue
+            boxes.append((max(u0 + s * x - pad, 0), max(v0 + s * y - pad, 0),
+                          min(u0 + s * (x + w) + pad, width), min(v0 + s * (y + h) + pad, height)))
+        return boxes
+
     def _search(self, bgr: np.ndarray, box: tuple[int, int, int, int], expected_area_px: float | None) -> Detection | None:
-        """The best deck inside box (u0, v0, u1, v1) of the frame. A blob the box cuts (touching a side of it
-        that is not the image's border) is no deck: it may be one seen only in part."""
+        """The best deck inside box (u0, v0, u1, v1) of the frame, at full resolution. A blob the box cuts
+        (touching a side of it that is not the image's border) is no deck: it may be one seen only in part."""
         u0, v0, u1, v1 = box
         height, width = bgr.shape[:2]
-        region = np.ascontiguousarray(bgr[v0:v1, u0:u1])
-        hsv = cv2.cvtColor(region, cv2.COLOR_BGR2HSV)
+        hsv = cv2.cvtColor(np.ascontiguousarray(bgr[v0:v1, u0:u1]), cv2.COLOR_BGR2HSV)
         red = self._red(hsv)
         if self._open_kernel is not None:
             # Drops red specks (a noisy or textured frame would give thousands of blobs) yet keeps
@@ -308,7 +364,8 @@ class PlatformDetector:
             at_side = (bx <= 0, by <= 0, bx + bw >= red.shape[1], by + bh >= red.shape[0])
             if any(cut and at for cut, at in zip(cut_sides, at_side)):
                 continue
-            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px, (u0, v0), (width, height)):
+            for candidate in self._blob_candidates(hsv, red, blobs[i], expected_area_px, (u0, v0), (width, height),
+                                                   alone=len(blobs) == 1):
                 key = _preference(candidate, expected_area_px)
                 if best_key is None or key > best_key:
                     best, best_key = candidate, key
@@ -316,35 +373,37 @@ class PlatformDetector:
 
     # ---- one red blob ---------------------------------------------------
 
-    def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None):
+    def _blob_candidates(self, hsv, red, blob, expected_area_px, origin=(0, 0), image_size=None, alone=False):
         """Detections for the deck-top-level parts of one red blob of a region whose top-left is origin (u, v)
-        in the image of image_size (width, height)."""
-        roi, offset = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
-        # The blob's own pixels (holes filled): another blob may share the box.
-        inside = np.zeros(red[roi].shape, np.uint8)
-        cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-int(offset[0]), -int(offset[1])))
+        in the image of image_size (width, height); alone: the blob is the region's only one."""
+        roi, (x0, y0) = self._roi(cv2.boundingRect(blob), red.shape[1], red.shape[0])
+        if alone:
+            blob_mask = red[roi]
+        else:
+            # The blob's own pixels (holes filled): another blob may share the box.
+            inside = np.zeros(red[roi].shape, np.uint8)
+            cv2.drawContours(inside, [blob], 0, _MASK_ON, cv2.FILLED, offset=(-x0, -y0))
+            blob_mask = cv2.bitwise_and(red[roi], inside)
         width, height = image_size or (red.shape[1], red.shape[0])
-        offset = offset + np.asarray(origin, float)
-        blob_mask = cv2.bitwise_and(red[roi], inside)
+        offset = (x0 + origin[0], y0 + origin[1])
         found = False
-        for top in self._tops(hsv[roi][..., 2], blob_mask):
+        for top in self._tops(hsv[roi], blob_mask):
             for detection in self._parts(top, offset, width, height, expected_area_px):
                 found = True
                 yield detection
             if found:
                 return
 
-    def _tops(self, val, blob_mask):
+    def _tops(self, hsv, blob_mask):
         """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean), then
         the whole blob, for a split that found no deck (say a ring of compressed edge pixels split from the
         top: the split must not depend on how one renderer draws decks)."""
         c = self.config
         if c.split_shaded_sides:
-            threshold, separation, contrast = _otsu_u8(val[blob_mask > 0])
+            value_counts = cv2.calcHist([hsv], [2], blob_mask, [256], [0, 256]).ravel()
+            threshold, separation, contrast = _otsu_u8(value_counts)
             if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
-                top = blob_mask.copy()
-                top[val <= threshold] = 0
-                yield top
+                yield cv2.bitwise_and(blob_mask, cv2.inRange(hsv, (0, 0, threshold + 1), (255, 255, 255)))
         yield blob_mask
 
     def _parts(self, top, offset, width, height, expected_area_px):
@@ -360,22 +419,72 @@ class PlatformDetector:
             )
             if all(touches) or cv2.contourArea(part) < c.min_area_px:
                 continue
-            mask = np.zeros_like(top)
-            cv2.drawContours(mask, [part], 0, _MASK_ON, cv2.FILLED)
-            area = float(cv2.countNonZero(mask))
+            mask, area = _filled(top, part)
             if any(touches):
                 detection = self._clipped(mask, part, area, offset, expected_area_px)
             else:
                 detection = self._whole(mask, area, offset, expected_area_px)
+                if c.separate_merged and (detection is None or detection.confidence < c.separate_below_confidence):
+                    piece = max(self._pieces(mask, part, offset, width, height, expected_area_px),
+                                key=lambda d: d.confidence, default=None)
+                    if piece is not None and piece.confidence >= c.separate_min_confidence:
+                        detection = piece
             if detection is not None:
                 yield detection
 
-    def _roi(self, rect, width, height) -> tuple[tuple[slice, slice], np.ndarray]:
+    def _pieces(self, mask, part, offset, width, height, expected_area_px):
+        """Deck detections among the pieces of a whole blob cut between each pair of its deepest concave
+        points A, B. Where a deck and a red thing touching it meet, their outlines cross at two such points.
+        With the deck's side flush against the thing, the cut A-B is that side; with a corner of the deck
+        over the thing, the deck's two sides from A and B run on inside the blob to that corner C, where
+        their lines meet: the cut A-C-B. Each arc of the outline between A and B gives its own C (from its
+        own edges at A and B), and the pieces of every cut are tried."""
+        c = self.config
+        poly = cv2.approxPolyDP(part, max(2.0, 0.01 * cv2.arcLength(part, True)), True)
+        try:
+            defects = cv2.convexityDefects(poly, cv2.convexHull(poly, returnPoints=False))
+        except cv2.error:                         # a self-touching outline: OpenCV refuses its hull's order
+            return
+        if defects is None:
+            return
+        defects = defects.reshape(-1, 4)          # start, end, farthest point (indices into poly), depth
+        _, _, w, h = cv2.boundingRect(part)
+        depth_px = defects[:, 3] / 256.0          # fixed point, 8 fractional bits
+        deep = np.flatnonzero(depth_px >= c.separate_min_depth * max(w, h))
+        corners = sorted(int(k) for k in defects[deep[np.argsort(-depth_px[deep])][:_MAX_CUT_POINTS], 2])
+        pts = _pairs(poly.reshape(-1, 2))
+        n = len(pts)
+        for i in range(len(corners)):
+            for j in range(i + 1, len(corners)):
+                ia, ib = corners[i], corners[j]
+                a, b = pts[ia], pts[ib]
+                cuts = [[a, b]]
+                # The arc from A forwards to B, and the one from B forwards to A (around the end).
+                for a_along, b_along in ((pts[(ia + 1) % n], pts[ib - 1]), (pts[ia - 1], pts[(ib + 1) % n])):
+                    corner = _meet_beyond(a, a_along, b, b_along)
+                    if corner is not None:
+                        cuts.append([a, corner, b])
+                for cut_line in cuts:
+                    yield from self._whole_pieces(_cut(mask, cut_line), offset, width, height, expected_area_px)
+
+    def _whole_pieces(self, cut, offset, width, height, expected_area_px):
+        c = self.config
+        pieces, _ = cv2.findContours(cut, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if len(pieces) < 2:
+            return
+        for piece in pieces:
+            if cv2.contourArea(piece) < c.min_area_px:
+                continue
+            detection = self._whole(*_filled(cut, piece), offset, expected_area_px)
+            if detection is not None:
+                yield detection
+
+    def _roi(self, rect, width, height) -> tuple[tuple[slice, slice], tuple[int, int]]:
         """The blob's bounding box grown by the blur/Canny margin (clamped to the image), and its top-left (u, v)."""
         x, y, w, h = rect
         x0, y0 = max(x - self._pad_px, 0), max(y - self._pad_px, 0)
         x1, y1 = min(x + w + self._pad_px, width), min(y + h + self._pad_px, height)
-        return (slice(y0, y1), slice(x0, x1)), np.array([x0, y0], float)
+        return (slice(y0, y1), slice(x0, x1)), (x0, y0)
 
     def _whole(self, mask, area, offset, expected_area_px) -> Detection | None:
         """A blob clear of the border: fit the quadrilateral, check the shape, take the centroid."""
@@ -394,8 +503,8 @@ class PlatformDetector:
         if centroid is None:
             return None
         return Detection(
-            centroid_px=_pair(centroid + offset),
-            corners_px=tuple(_pair(p) for p in corners + offset),
+            centroid_px=(centroid[0] + offset[0], centroid[1] + offset[1]),
+            corners_px=_shifted(corners, offset),
             area_px=area,
             confidence=shape_score * _area_agreement(area, expected_area_px, c),
             clipped=False,
@@ -411,41 +520,41 @@ class PlatformDetector:
         if c.require_convex and solidity < c.min_fill_ratio:
             return None
         m = cv2.moments(mask, binaryImage=True)
-        centroid = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+        centroid = (m["m10"] / m["m00"], m["m01"] / m["m00"])
         box = order_clockwise(cv2.boxPoints(cv2.minAreaRect(outline)).astype(float))
         visible = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
         # Only "not larger than expected" can be checked: a visible part is smaller than the deck.
         too_large = expected_area_px is not None and area > expected_area_px
         agreement = _area_agreement(area, expected_area_px, c) if too_large else 1.0
         return Detection(
-            centroid_px=_pair(centroid + offset),
-            corners_px=tuple(_pair(p) for p in box + offset),
+            centroid_px=(centroid[0] + offset[0], centroid[1] + offset[1]),
+            corners_px=_shifted(box, offset),
             area_px=area,
             confidence=min(solidity, 1.0) * agreement * c.clipped_confidence_scale,
             clipped=True,
             method=c.method,
-            visible_px=tuple(_pair(p) for p in visible.reshape(-1, 2).astype(float) + offset),
+            visible_px=_shifted(visible.reshape(-1, 2), offset),
         )
 
 
 # ---- quadrilateral fitting ------------------------------------------------
 
 
-def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
     """Published-code route: outline of the re-thresholded blurred mask, approxPolyDP to 4, sides refined."""
     _, binary = cv2.threshold(blurred, _MASK_ON // 2, _MASK_ON, cv2.THRESH_BINARY)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
-    outline = max(contours, key=cv2.contourArea)
+    outline = contours[0] if len(contours) == 1 else max(contours, key=cv2.contourArea)
     approx = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
     if len(approx) != 4:
         return None
     # Contour points are the centres of the outermost mask pixels, half a pixel inside the mask's edge.
-    return _refine_sides(approx.reshape(4, 2).astype(float), outline.reshape(-1, 2).astype(float), c, outward_px=0.5)
+    return _refine_sides(approx.reshape(4, 2), outline.reshape(-1, 2), c, outward_px=0.5)
 
 
-def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> np.ndarray | None:
+def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
     """Paper route: Canny edges, HoughLinesP segments grouped into four sides, adjacent sides intersected.
 
     Grouping: each segment's outward normal (pointing away from the blob's
@@ -485,12 +594,16 @@ def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> 
         members = (side == k) & (deviation <= c.hough_side_angle_tol_rad)
         if not members.any():
             return None
-        points = np.concatenate((a[members], b[members]))
+        points = np.concatenate((a[members], b[members])) - centre
         weights = np.concatenate((length[members], length[members]))
-        lines.append(_tls_lines(points, weights[None, :])[0])
+        fitted = _tls_lines(points, weights[None, :])
+        if fitted is None:
+            return None
+        lines.append(fitted[0])
     corners = _intersect_adjacent(lines)
     if corners is None:
         return None
+    corners = _shifted(corners, (float(centre[0]), float(centre[1])))
     return _refine_sides(corners, _subpixel_edge_points(blurred, edges), c, outward_px=0.0)
 
 
@@ -521,43 +634,70 @@ def _subpixel_edge_points(blurred: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.column_stack((xs + offset * du, ys + offset * dv))
 
 
-def _refine_sides(corners: np.ndarray, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> np.ndarray | None:
-    """Re-fit each side to the boundary points along it (trimmed at the rounded corners), move it outward_px
-    away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the major axis of
-    its points' scatter, in closed form for 2 x 2); the four sides are fitted at once."""
-    p = corners
-    side = np.roll(corners, -1, axis=0) - p                              # 4 x 2
-    side_len = np.hypot(side[:, 0], side[:, 1])
-    if side_len.min() < 2.0:
+def _refine_sides(corners, boundary: np.ndarray, c: DetectionConfig, outward_px: float) -> list[tuple[float, float]] | None:
+    """Re-fit each side to the boundary points (N x 2) along it (trimmed at the rounded corners), move it
+    outward_px away from the centre, and re-intersect. Each side's line is the total-least-squares fit (the
+    major axis of its points' scatter, in closed form for 2 x 2).
+
+    One matrix product gives every point's position along each side (0..1 between its corners, less 0.5)
+    and its distance across it, and one more the moments of each side's points; the 4-vector arithmetic is
+    in plain floats (numpy's per-call cost is most of the time on arrays this small)."""
+    q = _pairs(corners)
+    cu, cv = sum(u for u, _ in q) / 4.0, sum(v for _, v in q) / 4.0
+    along_rows, across_rows = [], []
+    for (u0, v0), (u1, v1) in zip(q, q[1:] + q[:1]):
+        su, sv = u1 - u0, v1 - v0
+        length2 = su * su + sv * sv
+        if length2 < 4.0:
+            return None
+        length = math.sqrt(length2)
+        along_rows.append((su / length2, sv / length2, -(u0 * su + v0 * sv) / length2 - 0.5))
+        across_rows.append((-sv / length, su / length, (u0 * sv - v0 * su) / length))
+    points = _homogeneous(boundary)
+    limits = np.array((0.5 - c.side_fit_trim_frac,) * 4 + (c.side_fit_inlier_px,) * 4)
+    inside = np.abs(points @ np.array(along_rows + across_rows).T) <= limits   # N x 8
+    lines = _tls_lines_h(points, (inside[:, :4] & inside[:, 4:]).T.astype(float))
+    if lines is None:
         return None
-    rel = boundary[None, :, :] - p[:, None, :]                          # 4 x N x 2
-    along = (rel[..., 0] * side[:, 0:1] + rel[..., 1] * side[:, 1:2]) / (side_len**2)[:, None]
-    across = np.abs(rel[..., 1] * side[:, 0:1] - rel[..., 0] * side[:, 1:2]) / side_len[:, None]
-    near = ((across <= c.side_fit_inlier_px) & (along >= c.side_fit_trim_frac)
-            & (along <= 1.0 - c.side_fit_trim_frac)).astype(float)      # 4 x N weights
-    if near.sum(axis=1).min() < 2:
-        return None
-    lines = _tls_lines(boundary, near)
-    centre = corners.mean(axis=0)
-    lines[lines[:, :2] @ centre + lines[:, 2] > 0.0] *= -1.0               # orient the normals outwards
-    lines[:, 2] -= outward_px
-    return _intersect_adjacent(list(lines))
+    # Normals outwards: the centre on the inner side of each line.
+    oriented = [(a, b, d) if a * cu + b * cv + d <= 0.0 else (-a, -b, -d) for a, b, d in lines]
+    return _intersect_adjacent([(a, b, d - outward_px) for a, b, d in oriented])
 
 
-def _tls_lines(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def _homogeneous(points: np.ndarray) -> np.ndarray:
+    """N x 2 points as N x 3 float rows (x, y, 1). For integer points such as a contour's, every product and
+    sum of _tls_lines_h is an integer well under 2^53, so exact."""
+    out = np.ones((len(points), 3))
+    out[:, :2] = points
+    return out
+
+
+def _tls_lines(points: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
     """K homogeneous lines (a, b, c), a x + b y + c = 0 with |(a, b)| = 1, each minimising the squared distances
-    of the N points weighted by its row of weights (K x N): the scatter matrix's major axis, closed form for 2 x 2."""
-    n = weights.sum(axis=1)
-    x, y = points[:, 0], points[:, 1]
-    mx, my = weights @ x / n, weights @ y / n
-    dx, dy = x[None, :] - mx[:, None], y[None, :] - my[:, None]
-    sxx, syy, sxy = (weights * dx * dx).sum(axis=1), (weights * dy * dy).sum(axis=1), (weights * dx * dy).sum(axis=1)
-    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    a, b = -np.sin(theta), np.cos(theta)
-    return np.column_stack((a, b, -(a * mx + b * my)))
+    of the N points (N x 2, best near 0 unless integers) weighted by its row of weights (K x N); None if a row
+    has fewer than two points' weight."""
+    return _tls_lines_h(_homogeneous(points), weights)
 
 
-def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
+_MOMENT_FACTORS = (np.array([2, 0, 1, 0, 1, 0]), np.array([2, 2, 2, 0, 1, 1]))  # (x, y, 1) -> 1, x, y, xx, yy, xy
+
+
+def _tls_lines_h(points_h: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
+    """_tls_lines on points given as N x 3 (x, y, 1): the scatter matrix's major axis, closed form for 2 x 2,
+    from the weighted raw moments (1, x, y, xx, yy, xy) of each row, one matrix product for all."""
+    products = points_h[:, _MOMENT_FACTORS[0]] * points_h[:, _MOMENT_FACTORS[1]]
+    lines = []
+    for n, sx, sy, sxx, syy, sxy in (weights @ products).tolist():
+        if n < 2.0:
+            return None
+        mx, my = sx / n, sy / n
+        theta = 0.5 * math.atan2(2.0 * (sxy - sx * my), (sxx - sx * mx) - (syy - sy * my))
+        a, b = -math.sin(theta), math.cos(theta)
+        lines.append((a, b, -(a * mx + b * my)))
+    return lines
+
+
+def _intersect_adjacent(lines) -> list[tuple[float, float]] | None:
     """Corner i = side i x side i+1 (sides in order around the polygon); None if two are near parallel."""
     corners = []
     for i in range(4):
@@ -565,32 +705,34 @@ def _intersect_adjacent(lines: list[np.ndarray]) -> np.ndarray | None:
         if abs(w) < 1e-6:
             return None
         corners.append((x / w, y / w))
-    return np.array(corners)
+    return corners
 
 
 # ---- quadrilateral geometry -------------------------------------------------
 
 
-def order_clockwise(corners: np.ndarray) -> np.ndarray:
+def order_clockwise(corners) -> list[tuple[float, float]]:
     """Clockwise on screen (v points down, so that is increasing atan2(v, u)), from the smallest u + v."""
-    pts = [(float(u), float(v)) for u, v in corners]
+    pts = _pairs(corners)
     cu, cv = sum(u for u, _ in pts) / len(pts), sum(v for _, v in pts) / len(pts)
     pts.sort(key=lambda q: math.atan2(q[1] - cv, q[0] - cu))
     first = min(range(len(pts)), key=lambda i: pts[i][0] + pts[i][1])
-    return np.array(pts[first:] + pts[:first])
+    return pts[first:] + pts[:first]
 
 
-def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> float | None:
-    """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one."""
-    edges = np.roll(corners, -1, axis=0) - corners
-    turns = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-    if c.require_convex and not (np.all(turns > 0.0) or np.all(turns < 0.0)):
+def _shape_score(corners: list[tuple[float, float]], area_px: float, c: DetectionConfig) -> float | None:
+    """fill / side ratio in 0..1 for a square-enough quadrilateral, None if it is not one (plain floats: four
+    points are far cheaper in Python than in numpy)."""
+    pts = corners
+    edges = [(pts[(i + 1) % 4][0] - pts[i][0], pts[(i + 1) % 4][1] - pts[i][1]) for i in range(4)]
+    turns = [edges[i][0] * edges[(i + 1) % 4][1] - edges[i][1] * edges[(i + 1) % 4][0] for i in range(4)]
+    if c.require_convex and not (all(t > 0.0 for t in turns) or all(t < 0.0 for t in turns)):
         return None
-    sides = np.hypot(edges[:, 0], edges[:, 1])
-    diagonals = np.hypot(*(corners[2] - corners[0])), np.hypot(*(corners[3] - corners[1]))
-    if sides.min() <= 0.0 or min(diagonals) <= 0.0:
+    sides = [math.hypot(*e) for e in edges]
+    diagonals = (math.dist(pts[0], pts[2]), math.dist(pts[1], pts[3]))
+    if min(sides) <= 0.0 or min(diagonals) <= 0.0:
         return None
-    side_ratio = sides.max() / sides.min()
+    side_ratio = max(sides) / min(sides)
     if side_ratio > c.max_side_ratio or max(diagonals) / min(diagonals) > c.max_diagonal_ratio:
         return None
     quad_area = polygon_area(corners)
@@ -600,28 +742,32 @@ def _shape_score(corners: np.ndarray, area_px: float, c: DetectionConfig) -> flo
     return fill / side_ratio
 
 
-def polygon_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
+def polygon_area(poly) -> float:
+    """The shoelace formula, for an N x 2 array or a list of pairs."""
+    pts = _pairs(poly)
+    return 0.5 * abs(sum(u0 * v1 - u1 * v0 for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1])))
 
 
-def _polygon_centroid(poly: np.ndarray) -> np.ndarray | None:
+def _polygon_centroid(pts: list[tuple[float, float]]) -> tuple[float, float] | None:
     """First-order moment of area over area (Algorithm 1, step 9), by the shoelace formula."""
-    x, y = poly[:, 0], poly[:, 1]
-    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
-    twice_area = float(cross.sum())
+    twice_area = cu = cv = 0.0
+    for (u0, v0), (u1, v1) in zip(pts, pts[1:] + pts[:1]):
+        cross = u0 * v1 - u1 * v0
+        twice_area += cross
+        cu += (u0 + u1) * cross
+        cv += (v0 + v1) * cross
     if abs(twice_area) < 1e-9:
         return None
-    return np.array([np.sum((x + np.roll(x, -1)) * cross), np.sum((y + np.roll(y, -1)) * cross)]) / (3.0 * twice_area)
+    return cu / (3.0 * twice_area), cv / (3.0 * twice_area)
 
 
-def _diagonal_crossing(corners: np.ndarray) -> np.ndarray | None:
+def _diagonal_crossing(corners: list[tuple[float, float]]) -> tuple[float, float] | None:
     """Where corner 0-2 meets corner 1-3: the projection of a planar square's centre under any perspective."""
-    h = [(p[0], p[1], 1.0) for p in corners]
+    h = [(u, v, 1.0) for u, v in corners]
     x, y, w = _cross3(_cross3(h[0], h[2]), _cross3(h[1], h[3]))
     if abs(w) < 1e-9:
         return None
-    return np.array([x / w, y / w])
+    return x / w, y / w
 
 
 def _area_agreement(area_px: float, expected_area_px: float | None, c: DetectionConfig) -> float:
@@ -664,8 +810,9 @@ def is_bgr8(frame: object) -> bool:
     )
 
 
-def _otsu_u8(values: np.ndarray) -> tuple[int, float, float]:
-    """Otsu's threshold t of uint8 values (classes <= t and > t), the classes' separation and contrast.
+def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
+    """Otsu's threshold t of uint8 values given as their 256-bin histogram (classes <= t and > t), the
+    classes' separation and contrast.
 
     Separation = (median_high - median_low) / mean of the classes' median absolute
     deviations: medians, because the anti-aliased rim pixels (red mixed with the
@@ -674,36 +821,70 @@ def _otsu_u8(values: np.ndarray) -> tuple[int, float, float]:
     (median_high - median_low) / median_high, which stays small when a
     saturated top is split in its own noise.
     """
-    counts = np.bincount(values, minlength=256).astype(float)
-    levels = np.arange(256.0)
-    w_low = np.cumsum(counts) / values.size
-    mu_low_sum = np.cumsum(counts * levels) / values.size
-    mu_total = mu_low_sum[-1]
-    w_both = w_low * (1.0 - w_low)
-    between = np.zeros(256)
-    ok = w_both > 1e-12
-    between[ok] = (mu_total * w_low[ok] - mu_low_sum[ok]) ** 2 / w_both[ok]
-    t = int(np.argmax(between))
-    if not ok[t]:
+    cum_levels = np.cumsum(counts, dtype=float)
+    total = float(cum_levels[-1])
+    if not total > 0.0:
+        return 255, 0.0, 0.0
+    # Between-class variance times total^4 (the same argmax): (mean_all w - mean_low-sum)^2 / (w (1 - w)).
+    level_sum = np.cumsum(counts * _LEVELS)
+    gap = float(level_sum[-1]) * cum_levels - level_sum * total
+    t = int(np.argmax(gap * gap / np.maximum(cum_levels * (total - cum_levels), 1.0)))   # 0 where a class is empty
+    cum = cum_levels.tolist()             # the rest in plain floats (exact: counts are integers)
+    n_low = cum[t]
+    if not 0.0 < n_low < total:
         return 255, 0.0, 0.0  # a single value: nothing to split
-    low, high = counts.copy(), counts.copy()
-    low[t + 1 :] = 0.0
-    high[: t + 1] = 0.0
-    (median_low, mad_low), (median_high, mad_high) = _median_mad(low), _median_mad(high)
-    gap = median_high - median_low
+    half_low, half_high = 0.5 * n_low, 0.5 * (total - n_low)
+    # A class's median: the first level with half of it at or under it.
+    median_low, median_high = bisect.bisect_left(cum, half_low), bisect.bisect_left(cum, n_low + half_high)
+    mad_low, mad_high = _mad(cum, median_low, 0, t, half_low), _mad(cum, median_high, t + 1, 255, half_high)
+    spread = median_high - median_low
     # Integer levels: a MAD of 0 means "under one level", not "exact".
-    return t, gap / max(0.5 * (mad_low + mad_high), 0.5), gap / max(median_high, 1.0)
+    return t, spread / max(0.5 * (mad_low + mad_high), 0.5), spread / max(median_high, 1.0)
 
 
-def _median_mad(counts: np.ndarray) -> tuple[float, float]:
-    """Median and median absolute deviation of a 256-bin histogram."""
-    levels = np.arange(256.0)
-    cum = np.cumsum(counts)
-    median = levels[np.searchsorted(cum, 0.5 * cum[-1])]
-    deviation = np.abs(levels - median)
-    order = np.argsort(deviation, kind="stable")
-    cum_dev = np.cumsum(counts[order])
-    return float(median), float(deviation[order][np.searchsorted(cum_dev, 0.5 * cum_dev[-1])])
+def _mad(cum: list[float], median: int, lo: int, hi: int, half: float) -> int:
+    """The median absolute deviation of the class of levels lo..hi (inclusive) of a cumulative histogram: the
+    least d with half the class within d of its median (as many steps as the MAD, which is small)."""
+    d = 0
+    while True:
+        a, b = max(median - d, lo), min(median + d, hi)
+        if cum[b] - (cum[a - 1] if a > 0 else 0.0) >= half:
+            return d
+        d += 1
+
+
+def _meet_beyond(a, a_along, b, b_along) -> tuple[float, float] | None:
+    """Where the line from a_along through a, carried on beyond a, meets the one from b_along through b carried
+    on beyond b; None if they are near parallel or meet behind either point."""
+    du, dv = a[0] - a_along[0], a[1] - a_along[1]
+    eu, ev = b[0] - b_along[0], b[1] - b_along[1]
+    det = du * ev - dv * eu
+    if abs(det) < 1e-6 * math.hypot(du, dv) * math.hypot(eu, ev):
+        return None
+    wu, wv = b[0] - a[0], b[1] - a[1]
+    s, t = (wu * ev - wv * eu) / det, (wu * dv - wv * du) / det    # a + s d = b + t e
+    return (a[0] + s * du, a[1] + s * dv) if s > 0.0 and t > 0.0 else None
+
+
+def _filled(like: np.ndarray, outline: np.ndarray) -> tuple[np.ndarray, float]:
+    """A mask the size of like with the outline filled (holes and all), and its pixel count."""
+    mask = np.zeros_like(like)
+    cv2.drawContours(mask, [outline], 0, _MASK_ON, cv2.FILLED)
+    return mask, float(cv2.countNonZero(mask))
+
+
+def _cut(mask: np.ndarray, polyline: list[tuple[float, float]]) -> np.ndarray:
+    """The mask with the polyline cleared, 4-connected (no 8-connected path crosses it) and carried on two
+    pixels past its ends, so that the pieces on either side come apart."""
+    (u0, v0), (u1, v1) = polyline[0], polyline[1]
+    (w0, x0), (w1, x1) = polyline[-1], polyline[-2]
+    first, last = math.hypot(u0 - u1, v0 - v1), math.hypot(w0 - w1, x0 - x1)
+    ends = [(u0 + 2.0 * (u0 - u1) / max(first, 1e-9), v0 + 2.0 * (v0 - v1) / max(first, 1e-9))]
+    ends += polyline[1:-1]
+    ends += [(w0 + 2.0 * (w0 - w1) / max(last, 1e-9), x0 + 2.0 * (x0 - x1) / max(last, 1e-9))]
+    cut = mask.copy()
+    cv2.polylines(cut, [np.round(np.array(ends)).astype(np.int32).reshape(-1, 1, 2)], False, 0, 1, cv2.LINE_4)
+    return cut
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
@@ -717,5 +898,13 @@ def _preference(d: Detection, expected_area_px: float | None) -> tuple[bool, flo
     return not d.clipped, d.area_px if expected_area_px is None else d.confidence
 
 
-def _pair(p: np.ndarray) -> tuple[float, float]:
-    return float(p[0]), float(p[1])
+def _pairs(points) -> list[tuple[float, float]]:
+    """An N x 2 array or a sequence of pairs as a list of (u, v) plain floats: numpy's per-call cost is most of
+    the time on a handful of points."""
+    return [(float(u), float(v)) for u, v in (points.tolist() if isinstance(points, np.ndarray) else points)]
+
+
+def _shifted(points, offset: tuple[float, float]) -> tuple[tuple[float, float], ...]:
+    """Points (an N x 2 array or pairs) moved by offset (u, v)."""
+    ou, ov = offset
+    return tuple((u + ou, v + ov) for u, v in _pairs(points))
