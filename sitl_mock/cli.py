@@ -179,15 +179,35 @@ def _positive_int(text: str) -> int:
 
 
 def add_campaign_parser(commands) -> None:
-    from sitl_mock.lab.campaign import SCENARIOS
+    from sitl_mock.lab.campaign import PATHS, SCENARIOS, SPEED_LIMITS
 
     campaign = commands.add_parser("campaign", help="fly one of the paper's simulated experiments in lockstep")
     campaign.add_argument("--scenario", choices=SCENARIOS, required=True,
                           help="lifelong: section 4.2.3 (Table 2); same-start: sections 4.2.1-4.2.2 (Figure 10)")
+    campaign.add_argument("--path", choices=PATHS,
+                          help="the UGV's path (default: the paper's: lifelong circular, same-start linear and "
+                               "circular)")
     campaign.add_argument("--vx", type=float, metavar="M/S",
-                          help="UGV forward speed (default: the paper's, 0.5)")
+                          help="UGV forward speed (default: the paper's, 0.5; random: the largest)")
     campaign.add_argument("--wz", type=float, metavar="RAD/S",
-                          help="UGV yaw rate of the circular path (default: the paper's, 0.05)")
+                          help="UGV yaw rate: the circle's, the square's at its corners, random: the largest "
+                               "(default: the paper's, 0.05); the circle's radius is 1.2 vx / wz (wheel slip)")
+    campaign.add_argument("--square-side", dest="square_side_m", type=_positive_float, metavar="M",
+                          help="--path square: side length (default: the simulator scenario's, 10)")
+    campaign.add_argument("--back-and-forth-leg", dest="back_and_forth_m", type=_positive_float, metavar="M",
+                          help="--path back_and_forth: leg length (default: the simulator scenario's, 10)")
+    campaign.add_argument("--random-segment", dest="random_segment_max_s", type=_positive_float, metavar="S",
+                          help="--path random: segments last U(0, S) s (default: the simulator scenario's, 10)")
+    campaign.add_argument("--wind", dest="wind_mps", type=_non_negative, metavar="M/S",
+                          help="steady wind speed (default: the simulator scenario's wind)")
+    campaign.add_argument("--wind-from", dest="wind_from_deg", type=float, default=0.0, metavar="DEG",
+                          help="with --wind: where it blows from, 0 north, 90 east (default 0)")
+    campaign.add_argument("--gust", dest="gust_std_mps", type=_non_negative, metavar="M/S",
+                          help="gusts' standard deviation (default: the simulator scenario's)")
+    campaign.add_argument("--speed-limits", choices=SPEED_LIMITS,
+                          help="paper: the AR.Drone's 2 m/s; arducopter: WPNAV_SPEED and ANGLE_MAX of the fitted "
+                               "model, also the companion's command limit (default: the simulator scenario's; "
+                               "without --sim the paper's)")
     campaign.add_argument("--cycles", type=_positive_int, default=50, metavar="N",
                           help="lifelong: takeoff-tracking-landing attempts (default 50)")
     campaign.add_argument("--runs", type=_positive_int, default=5, metavar="N",
@@ -226,7 +246,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     try:
         settings = campaign.CampaignSettings(
             scenario=args.scenario, controller=args.controller, vx=args.vx, wz=args.wz, cycles=args.cycles,
-            runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim, autopilot=args.autopilot)
+            runs=args.runs, prediction=args.prediction, seed=args.seed, sim=args.sim, autopilot=args.autopilot,
+            path=args.path, square_side_m=args.square_side_m, back_and_forth_m=args.back_and_forth_m,
+            random_segment_max_s=args.random_segment_max_s, wind_mps=args.wind_mps,
+            wind_from_deg=args.wind_from_deg, gust_std_mps=args.gust_std_mps, speed_limits=args.speed_limits)
         base = campaign_base(args.sim)
         jobs = campaign.campaign_jobs(settings, base, log_dir, keep_trace=args.plot)
         if log_dir:
@@ -242,7 +265,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    summary = campaign.summarize(settings, base, jobs, results)
+    summary = campaign.summarize(settings, jobs, results)
     text = json.dumps(_json_safe(summary), indent=2)
     try:
         if args.json:

@@ -20,7 +20,7 @@ from sitl_mock import cli
 from sitl_mock.sim.autopilot import Autopilot
 from sitl_mock.sim.camera import CameraConfig
 from sitl_mock.sim.camera_feed import CameraFeed
-from sitl_mock.lab.campaign import CampaignSettings, summarize
+from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs, summarize
 from sitl_mock.lab.harness import LockstepFlight, TelemetryLink, run_flight, truth_sample
 from sitl_mock.sim.platform import PlatformConfig
 from sitl_mock.sim.scenario import Scenario
@@ -132,7 +132,8 @@ def test_the_tracking_error_leaves_out_the_takeoff_climb(circular_flight):
 
 
 def test_campaign_summary_has_the_table2_keys(circular_flight):
-    summary = summarize(CampaignSettings("lifelong", cycles=1), Scenario(), [], [circular_flight])
+    settings = CampaignSettings("lifelong", cycles=1)
+    summary = summarize(settings, campaign_jobs(settings, Scenario()), [circular_flight])
     assert set(summary) == TABLE2_KEYS | {"settings"}
     assert summary["attempts"] == summary["successful_landings"] == 1
     assert summary["settings"]["camera_latency_s"] == CameraConfig().latency_s

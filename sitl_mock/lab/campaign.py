@@ -9,6 +9,13 @@
   circular (0.5 m/s, 0.05 rad/s) path, `runs` flights per box (seeds seed ..
   seed + runs - 1), with and without prediction.
 
+Beyond the paper (issue 10), either scenario flies any `PATHS` (`path`, with
+the square's side, the back-and-forth leg and the random segments' length),
+in steady wind with gusts, and with either speed limit: the paper's AR.Drone
+(2 m/s, the default without a simulator scenario) or ArduCopter's own
+(WPNAV_SPEED, with ANGLE_MAX in the fitted model), which then is also the
+companion's command limit (`control.v_max_mps`, the airframe's limit).
+
 A campaign is a list of `Job`s (one flight each, picklable, so independent
 flights can run in separate processes) and a summary of their results. The
 optional plots follow the paper's Figures 6-13 and need matplotlib, which is
@@ -23,13 +30,21 @@ import platform as host
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from companion.config import CompanionConfig, load_config
 from companion.core.cycle_mission import CycleConfig
 from sitl_mock.lab.harness import LINK_LATENCY_S, PHYSICS_DT_S, AttemptResult, FlightResult, run_flight
+from sitl_mock.lab.scenarios import PAPER_VMAX_XY_MPS, with_wind
 from sitl_mock.sim.scenario import Scenario
 
 SCENARIOS = ("lifelong", "same-start")
+PATHS = ("linear", "circular", "square", "back_and_forth", "random")
+SPEED_LIMITS = ("paper", "arducopter")
+# The path parameters a campaign may set, each with the one path it belongs to (UgvConfig's field names).
+PATH_PARAMETERS = {"square_side_m": "square", "back_and_forth_m": "back_and_forth",
+                   "random_segment_max_s": "random"}
+TURNING_PATHS = ("circular", "square")   # wz is their yaw rate (the square's at its corners); random: the largest
 LIFELONG_DEFAULT = (0.5, 0.05)                     # section 4.2.3, nominal conditions
 SAME_START_PATHS = (("linear", 0.5, 0.0), ("circular", 0.5, 0.05))   # section 4.2.1
 LIFELONG_CYCLES = dict(land_after_s=10.0, land_after="takeoff", rest_s=1.0)
@@ -50,12 +65,51 @@ class CampaignSettings:
     seed: int = 1
     sim: str | None = None              # simulator scenario (name or YAML) the campaign starts from
     autopilot: str = "ardupilot"        # the mock's personality: ardupilot or px4
+    path: str | None = None             # one of PATHS; None: the paper's (lifelong circular, same-start both)
+    square_side_m: float | None = None  # None: the simulator scenario's (PATH_PARAMETERS)
+    back_and_forth_m: float | None = None
+    random_segment_max_s: float | None = None
+    wind_mps: float | None = None       # steady wind speed; None: the simulator scenario's wind
+    wind_from_deg: float = 0.0          # where it blows from: 0 north, 90 east
+    gust_std_mps: float | None = None   # None: the simulator scenario's
+    speed_limits: str | None = None     # one of SPEED_LIMITS; None: the simulator scenario's (without one: paper)
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
             raise ValueError(f"scenario: {self.scenario!r} is not one of {', '.join(SCENARIOS)}")
         if self.cycles < 1 or self.runs < 1:
             raise ValueError("cycles and runs must be >= 1")
+        if self.path is not None and self.path not in PATHS:
+            raise ValueError(f"path: {self.path!r} is not one of {', '.join(PATHS)}")
+        if self.speed_limits is not None and self.speed_limits not in SPEED_LIMITS:
+            raise ValueError(f"speed limits: {self.speed_limits!r} is not one of {', '.join(SPEED_LIMITS)}")
+        if self.vx is not None and not self.vx > 0:
+            raise ValueError(f"vx: {self.vx:g} m/s must be above 0 (a path is driven forwards)")
+        path = self.path or ("circular" if self.scenario == "lifelong" else None)
+        if self.wz is not None:
+            if path == "linear":
+                raise ValueError("wz: the linear path has no yaw rate")
+            if path in TURNING_PATHS and self.wz == 0:
+                raise ValueError(f"wz: the {path} path needs a yaw rate other than 0 (or --path linear)")
+            if path == "random" and self.wz < 0:
+                raise ValueError(f"wz: {self.wz:g} rad/s is the random path's largest yaw rate, it must be >= 0")
+        for name, owner in PATH_PARAMETERS.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if path != owner:
+                given = path or "the paper's linear and circular"
+                raise ValueError(f"{name}: applies to the {owner} path only (path: {given})")
+            if not value > 0:
+                raise ValueError(f"{name}: {value:g} must be above 0")
+        for name in ("wind_mps", "gust_std_mps"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ValueError(f"{name}: {value:g} m/s must be >= 0")
+        if self.wind_from_deg != 0.0 and self.wind_mps is None:
+            raise ValueError("wind_from_deg: give the wind's speed too (wind_mps)")
+        if not math.isfinite(self.wind_from_deg):
+            raise ValueError(f"wind_from_deg: {self.wind_from_deg} is not a direction")
 
 
 @dataclass(frozen=True)
@@ -84,41 +138,89 @@ def controller_config(name_or_path: str, prediction: bool | None) -> CompanionCo
     return dataclasses.replace(config, prediction=dataclasses.replace(config.prediction, enabled=prediction))
 
 
-def _with_ugv(scenario: Scenario, **changes) -> Scenario:
-    ugv = dataclasses.replace(scenario.world.ugv, **changes)
-    return dataclasses.replace(scenario, world=dataclasses.replace(scenario.world, ugv=ugv))
+def flight_setup(settings: CampaignSettings, base: Scenario, trajectory: str, vx: float, wz: float,
+                 prediction: bool | None, start_s: float = 0.0) -> tuple[Scenario, CompanionConfig]:
+    """The world and the companion's configuration of one flight; raises ValueError on a bad combination."""
+    ugv = dataclasses.replace(base.world.ugv, trajectory=trajectory, v_mps=vx, w_radps=wz, start_s=start_s,
+                              **{name: getattr(settings, name) for name in PATH_PARAMETERS
+                                 if getattr(settings, name) is not None})
+    scenario = dataclasses.replace(base, world=dataclasses.replace(base.world, ugv=ugv))
+    if settings.wind_mps is not None or settings.gust_std_mps is not None:
+        scenario = with_wind(scenario, settings.wind_mps, settings.wind_from_deg, settings.gust_std_mps)
+    config = controller_config(settings.controller, prediction)
+    if settings.speed_limits is None:
+        return scenario, config
+    vehicle = scenario.world.vehicle
+    if settings.speed_limits == "paper":
+        vmax = PAPER_VMAX_XY_MPS
+        vehicle = dataclasses.replace(vehicle, vmax_xy_mps=vmax)
+    else:
+        if vehicle.model != "arducopter":
+            raise ValueError(f"speed limits arducopter: the simulator's vehicle model is {vehicle.model!r}, "
+                             "which has no WPNAV_SPEED (use the arducopter model, or --speed-limits paper)")
+        vehicle = dataclasses.replace(vehicle, vmax_xy_mps=None)
+        vmax = vehicle.horizontal_speed_limit_mps
+    scenario = dataclasses.replace(scenario, world=dataclasses.replace(scenario.world, vehicle=vehicle))
+    # The companion's command limit is the airframe's: a 2 m/s cap would keep it from following a faster deck.
+    config = dataclasses.replace(config, control=dataclasses.replace(config.control, v_max_mps=vmax))
+    return scenario, config
 
 
 def _controller_slug(name_or_path: str) -> str:
     return Path(name_or_path).stem
 
 
-def lifelong_speeds(settings: CampaignSettings) -> tuple[float, float]:
-    return (LIFELONG_DEFAULT[0] if settings.vx is None else settings.vx,
-            LIFELONG_DEFAULT[1] if settings.wz is None else settings.wz)
+_SLUG_NAMES = {"square_side_m": "side", "back_and_forth_m": "leg", "random_segment_max_s": "segment"}
+
+
+def path_slug(settings: CampaignSettings) -> str:
+    """What sets the flights apart beyond path and speeds, for file names: path parameters, wind, limits."""
+    parts = [f"{_SLUG_NAMES[name]}{getattr(settings, name):g}" for name in PATH_PARAMETERS
+             if getattr(settings, name) is not None]
+    if settings.wind_mps is not None:
+        parts.append(f"wind{settings.wind_mps:g}from{settings.wind_from_deg:g}")
+    if settings.gust_std_mps is not None:
+        parts.append(f"gust{settings.gust_std_mps:g}")
+    if settings.speed_limits is not None:
+        parts.append(f"{settings.speed_limits}-limits")
+    return "".join(f"-{p}" for p in parts)
+
+
+def lifelong_path(settings: CampaignSettings) -> tuple[str, float, float]:
+    """(trajectory, vx, wz) of the life-long flight: the paper's circle at (0.5, 0.05) unless told otherwise."""
+    path = settings.path or "circular"
+    vx = LIFELONG_DEFAULT[0] if settings.vx is None else settings.vx
+    wz = 0.0 if path == "linear" else (LIFELONG_DEFAULT[1] if settings.wz is None else settings.wz)
+    return path, vx, wz
 
 
 def lifelong_jobs(settings: CampaignSettings, base: Scenario, log_dir: Path | None = None,
                   keep_trace: bool = False) -> list[Job]:
-    vx, wz = lifelong_speeds(settings)
-    config = controller_config(settings.controller, settings.prediction)
+    path, vx, wz = lifelong_path(settings)
+    scenario, config = flight_setup(settings, base, path, vx, wz, settings.prediction)
     name = _controller_slug(settings.controller)
-    slug = f"lifelong-{name}-vx{vx:g}-wz{wz:g}-seed{settings.seed}" + _prediction_suffix(settings.prediction)
+    where = "" if path == "circular" else f"-{path}"
+    slug = (f"lifelong-{name}{where}-vx{vx:g}-wz{wz:g}{path_slug(settings)}-seed{settings.seed}"
+            + _prediction_suffix(settings.prediction))
+    where = "" if path == "circular" else f" {path}"
     return [Job(
-        label=f"{name} lifelong ({vx:g}, {wz:g}) seed {settings.seed}", slug=slug,
-        scenario=_with_ugv(base, trajectory="circular", v_mps=vx, w_radps=wz),
-        config=config, cycles=CycleConfig(attempts=settings.cycles, **LIFELONG_CYCLES), seed=settings.seed,
-        max_sim_s=settings.cycles * MAX_SIM_PER_ATTEMPT_S + MAX_SIM_MARGIN_S,
+        label=f"{name} lifelong{where} ({vx:g}, {wz:g}) seed {settings.seed}", slug=slug,
+        scenario=scenario, config=config, cycles=CycleConfig(attempts=settings.cycles, **LIFELONG_CYCLES),
+        seed=settings.seed, max_sim_s=settings.cycles * MAX_SIM_PER_ATTEMPT_S + MAX_SIM_MARGIN_S,
         log_path=str(log_dir / f"{slug}.csv") if log_dir else None, keep_trace=keep_trace,
         autopilot=settings.autopilot,
     )]
 
 
 def same_start_boxes(settings: CampaignSettings) -> list[tuple[str, float, float, bool]]:
-    """(trajectory, vx, wz, prediction) of each box."""
+    """(trajectory, vx, wz, prediction) of each box: the paper's two paths, or the one asked for."""
     variants = (True, False) if settings.prediction is None else (settings.prediction,)
+    if settings.path is None:
+        paths = SAME_START_PATHS
+    else:
+        paths = ((settings.path, LIFELONG_DEFAULT[0], 0.0 if settings.path == "linear" else LIFELONG_DEFAULT[1]),)
     boxes = []
-    for trajectory, vx, wz in SAME_START_PATHS:
+    for trajectory, vx, wz in paths:
         vx = vx if settings.vx is None else settings.vx
         wz = wz if settings.wz is None or trajectory == "linear" else settings.wz
         boxes.extend((trajectory, vx, wz, prediction) for prediction in variants)
@@ -131,12 +233,13 @@ def same_start_jobs(settings: CampaignSettings, base: Scenario, log_dir: Path | 
     name = _controller_slug(settings.controller)
     jobs = []
     for trajectory, vx, wz, prediction in same_start_boxes(settings):
-        config = controller_config(settings.controller, prediction)
         # Section 4.2.1: "the UGV starts moving at the same time that the UAV takes off".
-        scenario = _with_ugv(base, trajectory=trajectory, v_mps=vx, w_radps=wz, start_s=cycles.first_takeoff_s)
+        scenario, config = flight_setup(settings, base, trajectory, vx, wz, prediction,
+                                        start_s=cycles.first_takeoff_s)
+        speeds = "" if settings.path is None else f"-vx{vx:g}-wz{wz:g}"
         for seed in range(settings.seed, settings.seed + settings.runs):
             pred = "w" if prediction else "wo"
-            slug = f"same-start-{name}-{trajectory}-{pred}-pred-seed{seed}"
+            slug = f"same-start-{name}-{trajectory}{speeds}{path_slug(settings)}-{pred}-pred-seed{seed}"
             jobs.append(Job(
                 label=f"{name} same-start {trajectory} {pred}/ pred seed {seed}", slug=slug,
                 scenario=scenario, config=config, cycles=cycles, seed=seed,
@@ -194,12 +297,26 @@ def run_job(job: Job) -> FlightResult:
 
 def run_jobs(jobs: list[Job], processes: int = 1) -> list[FlightResult]:
     """Results in the order of the jobs; independent flights spread over `processes` processes."""
+    results: list[FlightResult | None] = [None] * len(jobs)
+    for i, result in iter_jobs(jobs, processes):
+        results[i] = result
+    return results
+
+
+def _run_indexed(task: tuple[int, Job]) -> tuple[int, FlightResult]:
+    return task[0], run_job(task[1])
+
+
+def iter_jobs(jobs: list[Job], processes: int = 1) -> Iterator[tuple[int, FlightResult]]:
+    """(index of the job, its result) as each flight ends, from `processes` processes."""
     processes = max(1, min(processes, len(jobs)))
     if processes == 1:
-        return [run_job(job) for job in jobs]
-    jobs = [dataclasses.replace(job, single_thread=True) for job in jobs]
+        for i, job in enumerate(jobs):
+            yield i, run_job(job)
+        return
+    tasks = [(i, dataclasses.replace(job, single_thread=True)) for i, job in enumerate(jobs)]
     with multiprocessing.get_context("spawn").Pool(processes) as pool:
-        return pool.map(run_job, jobs, chunksize=1)
+        yield from pool.imap_unordered(_run_indexed, tasks, chunksize=1)
 
 
 # -- summaries ------------------------------------------------------------------------------
@@ -232,28 +349,36 @@ def simulator_settings(base: Scenario) -> dict:
     }
 
 
-def campaign_settings_dict(settings: CampaignSettings, base: Scenario) -> dict:
-    vx, wz = lifelong_speeds(settings) if settings.scenario == "lifelong" else (settings.vx, settings.wz)
+def campaign_settings_dict(settings: CampaignSettings, jobs: list[Job]) -> dict:
+    """The campaign's settings, with the simulator's as its first flight has them (wind and limits applied)."""
+    path, vx, wz = lifelong_path(settings) if settings.scenario == "lifelong" else (settings.path, settings.vx,
+                                                                                     settings.wz)
     prediction = settings.prediction
     if prediction is None and settings.scenario == "lifelong":
         prediction = load_config(settings.controller).prediction.enabled
-    out = {"scenario": settings.scenario, "vx": vx, "wz": wz, "cycles": settings.cycles,
-           "controller": settings.controller, "prediction": "both" if prediction is None else prediction,
+    out = {"scenario": settings.scenario, "path": path or "the paper's", "vx": vx, "wz": wz,
+           "cycles": settings.cycles, "controller": settings.controller,
+           "prediction": "both" if prediction is None else prediction,
            "seed": settings.seed, "autopilot": settings.autopilot}
     if settings.scenario == "same-start":
         out["runs"] = settings.runs
+    first = jobs[0]
+    ugv = first.scenario.world.ugv
+    out.update({name: getattr(ugv, name) for name, owner in PATH_PARAMETERS.items() if path == owner})
+    out["speed_limits"] = settings.speed_limits or "the simulator scenario's"
+    out["companion_v_max_mps"] = first.config.control.v_max_mps
     out["simulator"] = settings.sim or "built-in defaults"
-    out.update(simulator_settings(base))
+    out.update(simulator_settings(first.scenario))
     return out
 
 
-def summarize(settings: CampaignSettings, base: Scenario, jobs: list[Job], results: list[FlightResult]) -> dict:
+def summarize(settings: CampaignSettings, jobs: list[Job], results: list[FlightResult]) -> dict:
     """The campaign's JSON: Table 2 for lifelong, the Figure 10 boxes for same-start."""
     if settings.scenario == "lifelong":
         out = results[0].table2()
     else:
         out = {"boxes": same_start_summary(jobs, results)}
-    out["settings"] = campaign_settings_dict(settings, base)
+    out["settings"] = campaign_settings_dict(settings, jobs)
     return out
 
 

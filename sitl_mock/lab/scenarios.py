@@ -5,6 +5,7 @@ Any key left out keeps its default; errors name the key, as they do for the comp
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 from companion.config_loader import ConfigError, build, find_yaml, read_yaml
@@ -32,6 +33,19 @@ def paper_scenario() -> Scenario:
     base = Scenario()
     vehicle = dataclasses.replace(base.world.vehicle, vmax_xy_mps=PAPER_VMAX_XY_MPS)
     return dataclasses.replace(base, world=dataclasses.replace(base.world, vehicle=vehicle))
+
+
+def with_wind(scenario: Scenario, speed_mps: float | None, from_deg: float = 0.0,
+              gust_std_mps: float | None = None) -> Scenario:
+    """The scenario with a steady wind of speed_mps blowing from from_deg (0 north, 90 east) and gusts of
+    gust_std_mps; None keeps the scenario's mean wind or gusts."""
+    wind = scenario.world.wind
+    if speed_mps is not None:
+        frm = math.radians(from_deg)
+        wind = dataclasses.replace(wind, north_mps=-speed_mps * math.cos(frm), east_mps=-speed_mps * math.sin(frm))
+    if gust_std_mps is not None:
+        wind = dataclasses.replace(wind, gust_std_mps=gust_std_mps)
+    return dataclasses.replace(scenario, world=dataclasses.replace(scenario.world, wind=wind))
 
 
 def campaign_base(sim: str | None) -> Scenario:

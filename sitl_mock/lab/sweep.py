@@ -35,7 +35,7 @@ from companion.config_loader import ConfigError, build, find_yaml, read_yaml
 from companion.core.cycle_mission import CycleConfig
 from sitl_mock.lab.campaign import describe
 from sitl_mock.lab.harness import LINK_LATENCY_S, FlightResult, run_flight
-from sitl_mock.lab.scenarios import CONFIG_DIR, load_scenario
+from sitl_mock.lab.scenarios import CONFIG_DIR, load_scenario, with_wind
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
@@ -262,16 +262,13 @@ def scenario_for(base: Scenario, values: dict) -> Scenario:
     """The base scenario with the attempt's conditions in it (link latency and config go elsewhere)."""
     w = base.world
     ugv = dataclasses.replace(w.ugv, trajectory=values["path"], v_mps=values["v_mps"], w_radps=values["w_radps"])
-    frm = math.radians(values["wind_from_deg"])
-    speed = values["wind_speed_mps"]
-    wind = dataclasses.replace(w.wind, north_mps=-speed * math.cos(frm), east_mps=-speed * math.sin(frm),
-                               gust_std_mps=values["gust_std_mps"])
     scale = values["sensor_noise_scale"]
     sensors = dataclasses.replace(w.sensors, **{f: getattr(w.sensors, f) * scale for f in SENSOR_NOISE_FIELDS})
     camera = dataclasses.replace(base.camera, latency_s=values["camera_latency_s"],
                                  noise_std=values["camera_noise_std"])
-    world = dataclasses.replace(w, ugv=ugv, wind=wind, sensors=sensors)
-    return dataclasses.replace(base, world=world, camera=camera)
+    world = dataclasses.replace(w, ugv=ugv, sensors=sensors)
+    return with_wind(dataclasses.replace(base, world=world, camera=camera), values["wind_speed_mps"],
+                     values["wind_from_deg"], values["gust_std_mps"])
 
 
 def fly_attempt(sweep: Sweep, attempt: int, keep_trace: bool = False,
