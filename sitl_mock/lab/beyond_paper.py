@@ -3,13 +3,14 @@
 Each row is a life-long campaign (`campaign.lifelong_jobs`: the land signal
 10 s after each takeoff, 1 s of rest on the deck) with the `default`
 configuration on the fitted ArduCopter vehicle, in lockstep, split over
-several seeds (`--seeds`, `--attempts` in all per row); every attempt is
+several seeds (`--seeds` flights of `--per-flight` attempts); every attempt is
 counted on the first try (a re-localization fails it). The MAE is taken from
 the first TRACKING to the touchdown; the takeoff climb is reported apart.
 Each flight's figures are appended to a JSON-lines file as it ends, so an
 interrupted run goes on where it stopped (the flights already there, with the
-same settings, are not flown again) and the table can be written from what
-has been flown (`--report-only`).
+same settings, are not flown again), a later run with more seeds adds to the
+rows, and the table is written from every flight there (`--report-only`: fly
+nothing). The targets count 50 attempts; a row with fewer says so.
 """
 from __future__ import annotations
 
@@ -21,7 +22,6 @@ import math
 import os
 import shlex
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +34,7 @@ from sitl_mock.lab.scenarios import paper_scenario
 OUT = ROOT / "docs" / "beyond_paper.md"
 RAW = ROOT / "docs" / "beyond_paper.jsonl"
 SLIP_FACTOR = paper_scenario().world.ugv.slip_factor    # circle radius = slip * v / w
+TARGET_ATTEMPTS = 50                                     # issue 10, item 4: 50 attempts over >= 3 seeds
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,8 @@ class Target:
     mae_max_m: float | None = None       # on x and on y
     touchdown_max_m: float | None = None
 
-    def describe(self, attempts: int) -> str:
-        parts = [f">= {self.landed_min * attempts / 50:g}/{attempts} landed"]
+    def describe(self) -> str:
+        parts = [f">= {self.landed_min}/{TARGET_ATTEMPTS} landed"]
         if self.off_deck_max is not None:
             parts.append("none off the deck" if self.off_deck_max == 0 else f"<= {self.off_deck_max} off the deck")
         if self.mae_max_m is not None:
@@ -87,12 +88,10 @@ ROWS = (
 )
 
 
-def row_settings(row: Row, attempts: int, seeds: int, first_seed: int) -> list[CampaignSettings]:
-    """One life-long flight per seed, the attempts shared out as evenly as they go."""
-    per, extra = divmod(attempts, seeds)
-    return [CampaignSettings("lifelong", controller="default", cycles=per + (k < extra), seed=first_seed + k,
-                             **row.settings)
-            for k in range(seeds) if per + (k < extra) > 0]
+def row_settings(row: Row, seeds: int, per_flight: int, first_seed: int) -> list[CampaignSettings]:
+    """One life-long flight of per_flight attempts for each seed."""
+    return [CampaignSettings("lifelong", controller="default", cycles=per_flight, seed=first_seed + k,
+                             **row.settings) for k in range(seeds)]
 
 
 # -- the flights' figures, one JSON line each ----------------------------------------------------
@@ -101,8 +100,9 @@ def flight_key(job: Job) -> str:
     return f"{job.slug}-attempts{job.cycles.attempts}"
 
 
-def flight_record(row: Row, job: Job, result: FlightResult) -> dict:
+def flight_record(row: Row, job: Job, result: FlightResult, command: str, commit: str) -> dict:
     return {
+        "command": command, "commit": commit,
         "row": row.name, "key": flight_key(job), "seed": job.seed, "planned_attempts": job.cycles.attempts,
         "attempts": [{"outcome": a.outcome, "success": a.success, "surface": a.surface, "crashed": a.crashed,
                       "touchdown_error_m": a.touchdown_error_m, "touchdown_distance_m": a.touchdown_distance_m,
@@ -145,6 +145,7 @@ def row_figures(records: list[dict]) -> dict:
     planned = sum(r["planned_attempts"] for r in records)
     return {
         "flights": len(records), "seeds": sorted(r["seed"] for r in records), "attempts": planned,
+        "per_flight": [r["planned_attempts"] for r in records],
         "never_started": planned - len(attempts),
         "landed": sum(a["success"] for a in attempts),
         "off_deck": sum(not a["success"] and a["surface"] is not None for a in attempts),
@@ -158,16 +159,20 @@ def row_figures(records: list[dict]) -> dict:
     }
 
 
-def target_met(target: Target, f: dict, planned: int) -> str:
-    if f["attempts"] < planned:
-        return f"not yet ({f['attempts']}/{planned} attempts flown)"
-    ok = f["landed"] >= target.landed_min * planned / 50
-    if target.off_deck_max is not None:
-        ok &= f["off_deck"] <= target.off_deck_max
+def target_met(target: Target, f: dict) -> str:
+    """Met, not met, or not yet known with fewer than TARGET_ATTEMPTS flown."""
+    failed_max = TARGET_ATTEMPTS - target.landed_min
+    failed = f["attempts"] - f["landed"]
+    off_deck = target.off_deck_max is not None and f["off_deck"] > target.off_deck_max
+    if failed > failed_max or off_deck:
+        return "**no**" + ("" if f["attempts"] >= TARGET_ATTEMPTS else f" (after {f['attempts']})")
+    ok = True
     if target.mae_max_m is not None:
         ok &= max(f["tracking"]["mae_x"], f["tracking"]["mae_y"]) <= target.mae_max_m   # NaN: not met
     if target.touchdown_max_m is not None:
         ok &= f["touchdown_max_m"] <= target.touchdown_max_m
+    if f["attempts"] < TARGET_ATTEMPTS:
+        return f"not yet ({f['attempts']} of {TARGET_ATTEMPTS} flown{'' if ok else '; MAE or touchdown above'})"
     return "yes" if ok else "**no**"
 
 
@@ -190,22 +195,22 @@ def settings_text(row: Row) -> str:
     return ", ".join(parts)
 
 
-def table(rows: list[tuple[Row, dict, int]]) -> list[str]:
+def table(rows: list[tuple[Row, dict]]) -> list[str]:
     lines = ["| row | landed | no land signal | off the deck (ground) | MAE x / y (m) | max \\|x\\| / \\|y\\| (m) | "
              "touchdown mean / max (m) | re-localizations | takeoff climb MAE x / y (m) | target | met? |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for row, f, planned in rows:
+    for row, f in rows:
         t, c = f["tracking"], f["takeoff"]
         lines.append(
             f"| {row.name} | {f['landed']}/{f['attempts']} | {f['never_started']} | {f['off_deck']} ({f['ground']}) | "
             f"{_m(t['mae_x'])} / {_m(t['mae_y'])} | {_m(t['max_x'])} / {_m(t['max_y'])} | "
             f"{_m(f['touchdown_mean_m'])} / {_m(f['touchdown_max_m'])} | {f['relocalizations']} | "
-            f"{_m(c['mae_x'])} / {_m(c['mae_y'])} | {row.target.describe(planned)} | "
-            f"{target_met(row.target, f, planned)} |")
+            f"{_m(c['mae_x'])} / {_m(c['mae_y'])} | {row.target.describe()} | "
+            f"{target_met(row.target, f)} |")
     return lines
 
 
-def render(command: str, commit: str, rows: list[tuple[Row, dict, int]], seeds: int, wall_s: float | None) -> str:
+def render(commands: list[str], commits: list[str], rows: list[tuple[Row, dict]]) -> str:
     base = paper_scenario()
     vehicle = base.world.vehicle.arducopter
     lines = [
@@ -214,16 +219,17 @@ def render(command: str, commit: str, rows: list[tuple[Row, dict, int]], seeds: 
         "Generated by `sitl_mock/lab/beyond_paper.py`; do not edit by hand, run the command again. "
         "What the figures mean and what falls short: [beyond_paper-discussion.md](beyond_paper-discussion.md).",
         "",
-        f"- Command: `{command}`",
-        f"- Commit: `{commit}` (when the flights started)",
-        f"- Date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- Machine: {machine()}"
-        + (f"; this run took {wall_s / 60:.1f} min of wall time" if wall_s is not None else ""),
+        "- Commands (each flies the flights not yet in the raw file, then writes this page from all there):",
+        *(f"  - `{c}`" for c in commands),
+        f"- Commit{'s' if len(commits) > 1 else ''} the flights ran at: " + ", ".join(f"`{c}`" for c in commits),
+        f"- Written: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- Machine: {machine()}",
         "",
         "Every row: lockstep harness (as [results.md](results.md)), companion configuration `default`, the "
         "fitted ArduCopter vehicle model (`model: arducopter`), built-in simulator defaults otherwise; a "
-        f"life-long campaign (land signal 10 s after each takeoff, 1 s rest on the deck) split over {seeds} "
-        "seeds (one flight each, seeds in the row's settings below). An attempt is a land signal, counted on "
+        "life-long campaign (land signal 10 s after each takeoff, 1 s rest on the deck) split over several seeds "
+        "(one flight each; seeds and attempts per flight in the row's settings below); the targets count "
+        f"{TARGET_ATTEMPTS} attempts. An attempt is a land signal, counted on "
         "the first try: one that re-localizes has failed. *Off the deck*: attempts that touched down but did "
         "not end as a landing on the deck (on the ground in brackets); *no land signal*: attempts of a flight "
         "that never came, because the flight never got back to TRACKING (failed). The MAE is the ground truth's "
@@ -239,10 +245,11 @@ def render(command: str, commit: str, rows: list[tuple[Row, dict, int]], seeds: 
         "",
         "## Each row's settings",
         "",
-        "| row | settings | flights (seeds) | simulated (s) | wall, summed over flights (s) |",
-        "|---|---|---|---|---|",
+        "| row | settings | flights (seeds) | attempts per flight | simulated (s) | wall, summed over flights (s) |",
+        "|---|---|---|---|---|---|",
         *(f"| {row.name} | {settings_text(row)} | {f['flights']} ({', '.join(map(str, f['seeds']))}) | "
-          f"{f['sim_time_s']:.0f} | {f['wall_time_s']:.0f} |" for row, f, _ in rows),
+          f"{', '.join(map(str, sorted(set(f['per_flight']))))} | {f['sim_time_s']:.0f} | {f['wall_time_s']:.0f} |"
+          for row, f in rows),
         "",
         f"Raw figures per flight: [{RAW.name}]({RAW.name}).",
         "",
@@ -251,18 +258,18 @@ def render(command: str, commit: str, rows: list[tuple[Row, dict, int]], seeds: 
 
 
 # -- running ----------------------------------------------------------------------------------------
-def plan(attempts: int, seeds: int, first_seed: int, only: list[int] | None,
+def plan(seeds: int, per_flight: int, first_seed: int, only: list[int] | None,
          log_dir: Path | None) -> list[tuple[Row, list[Job]]]:
     base = paper_scenario()
     chosen = [ROWS[i - 1] for i in only] if only else list(ROWS)
-    return [(row, [job for s in row_settings(row, attempts, seeds, first_seed)
+    return [(row, [job for s in row_settings(row, seeds, per_flight, first_seed)
                    for job in campaign_jobs(s, base, log_dir)]) for row in chosen]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sitl_mock.lab.beyond_paper", description=__doc__.splitlines()[0])
-    parser.add_argument("--attempts", type=int, default=50, help="attempts per row, shared over the seeds (default 50)")
-    parser.add_argument("--seeds", type=int, default=5, help="flights (seeds) per row (default 5)")
+    parser.add_argument("--seeds", type=int, default=5, help="flights per row, seeds SEED.. (default 5)")
+    parser.add_argument("--per-flight", type=int, default=10, help="attempts per flight (default 10: 5 x 10 = 50)")
     parser.add_argument("--seed", type=int, default=1, help="first seed (default 1)")
     parser.add_argument("--rows", type=int, nargs="+", metavar="N",
                         help=f"only these rows, 1-{len(ROWS)} (default all): " + "; ".join(
@@ -274,13 +281,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-dir", type=Path, help="one CSV log per flight here (for traces of failures)")
     parser.add_argument("--report-only", action="store_true", help="fly nothing: write the table from --raw")
     args = parser.parse_args(argv)
-    if args.attempts < 1 or args.seeds < 1 or args.jobs < 1 or args.seeds > args.attempts:
-        parser.exit(2, f"{parser.prog}: error: --attempts, --seeds and --jobs must be >= 1, --seeds <= --attempts\n")
+    if args.seeds < 1 or args.per_flight < 1 or args.jobs < 1:
+        parser.exit(2, f"{parser.prog}: error: --seeds, --per-flight and --jobs must be >= 1\n")
     if args.rows and not all(1 <= i <= len(ROWS) for i in args.rows):
         parser.exit(2, f"{parser.prog}: error: --rows: each must be in 1..{len(ROWS)}\n")
-    command = "python -m sitl_mock.lab.beyond_paper " + shlex.join(sys.argv[1:] if argv is None else argv)
+    command = ("python -m sitl_mock.lab.beyond_paper " + shlex.join(sys.argv[1:] if argv is None else argv)).strip()
     try:
-        rows = plan(args.attempts, args.seeds, args.seed, args.rows, args.log_dir)
+        rows = plan(args.seeds, args.per_flight, args.seed, args.rows, args.log_dir)
         done = read_records(args.raw)
         if args.log_dir:
             args.log_dir.mkdir(parents=True, exist_ok=True)
@@ -290,14 +297,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(1, f"{parser.prog}: error: {exc.filename}: {exc.strerror}\n")
     todo = [(row, job) for row, jobs in rows for job in jobs if flight_key(job) not in done]
     commit = git_commit()
-    wall0 = time.perf_counter()
     if todo and not args.report_only:
         print(f"{len(todo)} flights to fly ({len(done)} already in {args.raw})", file=sys.stderr)
         try:
             args.raw.parent.mkdir(parents=True, exist_ok=True)
             with args.raw.open("a") as raw:
                 for i, result in iter_jobs([job for _, job in todo], args.jobs):
-                    record = flight_record(todo[i][0], todo[i][1], result)
+                    record = flight_record(todo[i][0], todo[i][1], result, command, commit)
                     raw.write(json.dumps(record) + "\n")
                     raw.flush()
                     os.fsync(raw.fileno())
@@ -306,11 +312,13 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(130, f"{parser.prog}: interrupted (the flights that ended are in {args.raw})\n")
         except OSError as exc:
             parser.exit(1, f"{parser.prog}: error: {args.raw}: {exc.strerror}\n")
-    wall_s = time.perf_counter() - wall0 if todo and not args.report_only else None
-    figures = [(row, row_figures([done[flight_key(j)] for j in jobs if flight_key(j) in done]),
-                sum(j.cycles.attempts for j in jobs)) for row, jobs in rows]
+    records = list(done.values())
+    figures = [(row, row_figures([r for r in records if r["row"] == row.name])) for row in ROWS
+               if any(r["row"] == row.name for r in records)]
+    commands = list(dict.fromkeys(r["command"] for r in records))
+    commits = list(dict.fromkeys(r["commit"] for r in records))
     try:
-        args.out.write_text(render(command.strip(), commit, figures, args.seeds, wall_s))
+        args.out.write_text(render(commands, commits, figures))
     except OSError as exc:
         parser.exit(1, f"{parser.prog}: error: {args.out}: {exc.strerror}\n")
     print(f"wrote {args.out}", file=sys.stderr)
