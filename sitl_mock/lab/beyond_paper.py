@@ -28,7 +28,7 @@ from pathlib import Path
 from companion.config_loader import ConfigError
 from sitl_mock.lab.campaign import CampaignSettings, Job, campaign_jobs, describe, iter_jobs, machine
 from sitl_mock.lab.harness import FlightResult
-from sitl_mock.lab.results import ROOT, git_commit
+from sitl_mock.lab.results import ROOT, git_commit, write_page
 from sitl_mock.lab.scenarios import paper_scenario
 
 OUT = ROOT / "docs" / "beyond_paper.md"
@@ -317,12 +317,7 @@ def main(argv: list[str] | None = None) -> int:
                if any(r["row"] == row.name for r in records)]
     commands = list(dict.fromkeys(r["command"] for r in records))
     commits = list(dict.fromkeys(r["commit"] for r in records))
-    try:
-        args.out.write_text(render(commands, commits, figures))
-    except OSError as exc:
-        parser.exit(1, f"{parser.prog}: error: {args.out}: {exc.strerror}\n")
-    print(f"wrote {args.out}", file=sys.stderr)
-    return 0
+    return write_page(parser, args.out, render(commands, commits, figures))
 
 
 if __name__ == "__main__":
