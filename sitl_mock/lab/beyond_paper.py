@@ -257,6 +257,52 @@ def render(commands: list[str], commits: list[str], rows: list[tuple[Row, dict]]
     return "\n".join(lines)
 
 
+# -- where the error comes from: the flights' CSV logs ---------------------------------------------------
+PHASES = ("TRACKING, its first 2 s", "TRACKING, after", "LANDING")
+ON_DECK_M = 0.02            # a logged frame at most this high above the deck top is not counted (on the deck)
+
+
+def phase_errors(log_path: Path) -> dict[str, dict]:
+    """Mean |error| per phase of a flight's log (`--log-dir`), the truth's and the truth's minus the
+    controller's (what the companion's own error, the target it steers to, leaves out)."""
+    import csv
+
+    sums: dict[str, list[float]] = {}
+    state, entered = None, 0.0
+    with open(log_path, newline="") as f:
+        for r in csv.DictReader(f):
+            t = float(r["t"])
+            if r["state"] != state:
+                state, entered = r["state"], t
+            if state not in ("TRACKING", "LANDING") or float(r["error_z"]) <= ON_DECK_M or not r["target_error_x"]:
+                continue
+            phase = PHASES[2] if state == "LANDING" else PHASES[0] if t - entered < 2.0 else PHASES[1]
+            ex, ey = float(r["error_x"]), float(r["error_y"])
+            s = sums.setdefault(phase, [0, 0.0, 0.0, 0.0, 0.0])
+            s[0] += 1
+            s[1] += abs(ex)
+            s[2] += abs(ey)
+            s[3] += abs(ex - float(r["target_error_x"]))
+            s[4] += abs(ey - float(r["target_error_y"]))
+    return {phase: {"frames": s[0], "mae_x": s[1] / s[0], "mae_y": s[2] / s[0], "bias_x": s[3] / s[0],
+                    "bias_y": s[4] / s[0]} for phase, s in sums.items()}
+
+
+def print_phases(log_dir: Path, rows: list[tuple[Row, list[Job]]]) -> None:
+    print("| row | phase | frames | MAE x / y (m) | \\|truth - controller's error\\| x / y (m) |")
+    print("|---|---|---|---|---|")
+    for row, jobs in rows:
+        logs = [log_dir / f"{job.slug}.csv" for job in jobs if (log_dir / f"{job.slug}.csv").exists()]
+        per_flight = [phase_errors(path) for path in logs]
+        for phase in PHASES:
+            parts = [f[phase] for f in per_flight if phase in f]
+            n = sum(p["frames"] for p in parts)
+            if n:
+                mean = {k: sum(p[k] * p["frames"] for p in parts) / n for k in ("mae_x", "mae_y", "bias_x", "bias_y")}
+                print(f"| {row.name} ({len(logs)} logs) | {phase} | {n} | {mean['mae_x']:.3f} / {mean['mae_y']:.3f} | "
+                      f"{mean['bias_x']:.3f} / {mean['bias_y']:.3f} |")
+
+
 # -- running ----------------------------------------------------------------------------------------
 def plan(seeds: int, per_flight: int, first_seed: int, only: list[int] | None,
          log_dir: Path | None) -> list[tuple[Row, list[Job]]]:
@@ -280,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"the flights' figures, JSON lines, appended to (default {RAW.relative_to(ROOT)})")
     parser.add_argument("--log-dir", type=Path, help="one CSV log per flight here (for traces of failures)")
     parser.add_argument("--report-only", action="store_true", help="fly nothing: write the table from --raw")
+    parser.add_argument("--phases", action="store_true",
+                        help="fly nothing: print each row's error per phase from the logs in --log-dir")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.per_flight < 1 or args.jobs < 1:
         parser.exit(2, f"{parser.prog}: error: --seeds, --per-flight and --jobs must be >= 1\n")
@@ -295,6 +343,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     except OSError as exc:
         parser.exit(1, f"{parser.prog}: error: {exc.filename}: {exc.strerror}\n")
+    if args.phases:
+        if not args.log_dir:
+            parser.exit(2, f"{parser.prog}: error: --phases reads the logs of --log-dir\n")
+        print_phases(args.log_dir, rows)
+        return 0
     todo = [(row, job) for row, jobs in rows for job in jobs if flight_key(job) not in done]
     commit = git_commit()
     if todo and not args.report_only:
