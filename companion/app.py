@@ -318,8 +318,7 @@ class Service:
             heartbeat_age_s=link.heartbeat_age_s(),
             vehicle_known=link.vehicle is not None,
             position_age_s=now - position.t if position is not None else math.inf,
-            ekf_problem=None if ekf is None or ekf.healthy else
-            f"EKF not healthy (flags {ekf.flags:#x}{', variance at failsafe level' if ekf.worst_variance >= 1 else ''})",
+            ekf_problem=ekf.problem if ekf is not None else None,
             range_age_s=abs(now - rangefinder.t) if rangefinder is not None else math.inf,
             range_min_m=rangefinder.min_m if rangefinder is not None else 0.0,
             frame_age_s=self.camera.frozen_for_s(now) if self.camera is not None else math.inf,

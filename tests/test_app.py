@@ -5,8 +5,10 @@ mock's ground truth and by what the autopilot model did, never by the service's 
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from pymavlink import mavutil
 
 from companion.config import load_config
 from companion.config_loader import ConfigError
+from companion.flight_log import COLUMNS
 from sitl_mock.sim.autopilot import Mode
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.sensors import SensorConfig
@@ -162,12 +165,22 @@ def process_take_off(rig: Rig):
     return proc
 
 
+def last_logged_t(log_dir) -> float:
+    """The t of the last complete row of the newest flight log in log_dir."""
+    newest = max(Path(log_dir).glob("flight-*.csv"))
+    rows = [r for r in csv.reader(newest.read_text().splitlines()) if r and not r[0].startswith("#")]
+    return max(float(r[0]) for r in rows[1:] if len(r) == len(COLUMNS))
+
+
 def test_restart_mid_flight_resumes_from_the_air_and_never_assumes_landed():
     rig = Rig(service=False)
     try:
         proc = process_take_off(rig)
         proc.kill()                                      # a crash: no cleanup, no hold
         proc.wait(5)
+        # The flight log lost at most the last second: its setpoint stream ran until the process died.
+        died_t = rig.autopilot.last_setpoint_t
+        assert died_t - last_logged_t(rig.log_dir) <= 1.0
         rig.start_service()
         rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
         rig.wait_for(lambda: rig.service.supervisor.pipeline.state.value in ("RELOCALIZING", "TRACKING"), 3.0, "resumed")

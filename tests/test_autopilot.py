@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 from sitl_mock.sim.autopilot import (
-    Arm, Autopilot, Disarm, Frame, Land, LandedState, MavResult, Mode,
+    Arm, Autopilot, AutopilotConfig, Disarm, Frame, Land, LandedState, MavResult, Mode,
     PositionTarget, SetMode, Takeoff,
 )
+from sitl_mock.sim.faults import EkfFaults, Faults
 from sitl_mock.sim.ugv import UgvConfig
-from sitl_mock.sim.world import World, WorldConfig
+from sitl_mock.sim.world import WindConfig, World, WorldConfig
 
 DT = 1 / 120
 VEL_ONLY = 0b0000_1101_1100_0111        # ignore position, acceleration, yaw, yaw rate
@@ -213,3 +214,59 @@ def test_position_target_in_local_offset_frame():
     run(ap, 10.0)
     d = ap.world.truth.p_world - ap.world.sensors.ekf_origin_world - p0
     assert d[0] == pytest.approx(3.0, abs=0.3) and d[1] == pytest.approx(-2.0, abs=0.3)
+
+
+def with_faults(faults, trajectory: str = "stationary") -> Autopilot:
+    return Autopilot(World(WorldConfig(ugv=UgvConfig(trajectory=trajectory)), faults))
+
+
+def test_a_short_ekf_upset_does_not_trigger_the_failsafe():
+    ap = airborne(with_faults(Faults(ekf=EkfFaults(unhealthy=(8.0, 0.6)))))
+    run(ap, 3.0, vel(0.0))
+    assert ap.mode == Mode.GUIDED and not ap.failsafes and not ap.ekf_failsafe
+
+
+def test_ekf_failsafe_lands_after_one_second_pauses_four_then_descends_without_position():
+    ap = airborne(with_faults(Faults(ekf=EkfFaults(unhealthy=(8.0, 5.0)))))
+    t_bad = 8.0
+    while ap.t < t_bad + 0.9:
+        ap.set_position_target(vel(0.0))
+        ap.step(DT)
+    assert ap.mode == Mode.GUIDED                       # 10 checks at 10 Hz: not yet
+    run(ap, 0.3, vel(0.0))
+    assert ap.mode == Mode.LAND and ap.ekf_failsafe
+    assert ap.failsafes == [(pytest.approx(t_bad + 1.0, abs=0.12), "EKF failsafe: LAND")]
+    z0 = ap.world.truth.p_world[2]
+    run(ap, 3.0, vel(1.0))                              # setpoints count for nothing in LAND
+    assert abs(ap.world.truth.p_world[2] - z0) < 0.1    # the 4 s pause
+    run(ap, 3.0)
+    assert ap.world.truth.p_world[2] - z0 > 0.5         # then down
+    run(ap, 15.0)
+    assert not ap.armed and ap.mode == Mode.LAND        # landed and disarmed; the mode stays
+
+
+def test_ekf_failsafe_in_land_mode_drifts_with_the_wind():
+    wind = WorldConfig(ugv=UgvConfig(trajectory="stationary"), wind=WindConfig(north_mps=2.0))
+    ap = airborne(Autopilot(World(wind, Faults(ekf=EkfFaults(unhealthy=(8.0, 30.0), drift_mps=0.0)))))
+    ap.command(Land())
+    run(ap, 2.5)                                        # the EKF goes bad at 8 s; 1 s later the failsafe
+    assert ap.failsafes[-1][1] == "EKF failsafe: LAND without position"
+    p0 = ap.world.truth.p_world.copy()
+    run(ap, 3.0)
+    assert ap.world.truth.p_world[0] - p0[0] > 3.0      # blown north, no position hold against 2 m/s
+
+
+def test_the_ekf_check_is_off_with_fs_ekf_thresh_zero():
+    world = World(WorldConfig(ugv=UgvConfig(trajectory="stationary")), Faults(ekf=EkfFaults(unhealthy=(0.0, 60.0))))
+    ap = airborne(Autopilot(world, AutopilotConfig(fs_ekf_thresh=0.0)))
+    run(ap, 3.0, vel(0.0))
+    assert ap.mode == Mode.GUIDED and not ap.failsafes
+
+
+def test_guid_timeout_is_recorded_once_per_lapse():
+    ap = airborne(make())
+    run(ap, 1.0, vel(0.5))
+    run(ap, 4.0)
+    run(ap, 1.0, vel(0.5))
+    run(ap, 4.0)
+    assert [name for _, name in ap.failsafes] == ["GUID_TIMEOUT: stopped"] * 2

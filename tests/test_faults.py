@@ -8,8 +8,18 @@ import pytest
 
 from sitl_mock.cli import main as sitl_mock_main
 from sitl_mock.lab.scenarios import ScenarioError, load_faults, scenario_from_dict
-from sitl_mock.sim.faults import CameraFaultModel, CameraFaults, Faults, LinkFaultModel, LinkFaults
+from companion.config import load_config
+from companion.core.cycle_mission import CycleConfig
+from companion.mavlink.link import EkfStatus
+from sitl_mock.lab.faults_table import Trial, run_trial
+from sitl_mock.lab.harness import LockstepFlight
+from sitl_mock.sim.faults import (BatteryFaults, CameraFaultModel, CameraFaults, EkfFaults, Faults, LinkFaultModel,
+                                  LinkFaults, RangefinderFaults, SensorFaultModel, WindFaults)
 from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.sensors import ekf_status_flags
+from sitl_mock.sim.ugv import UgvConfig
+from sitl_mock.sim.vehicle import VehicleCommand
+from sitl_mock.sim.world import World, WorldConfig
 from sitl_mock.wire.faulty_link import FaultyLink
 from tests.flight_rig import Rig
 from tests.test_app import TAKEOFF_TO_TRACKING_S, deck_offset_m, take_off
@@ -107,6 +117,125 @@ def test_fault_keys_are_checked_and_a_faults_file_replaces_the_scenarios(tmp_pat
     assert sitl_mock_main(["--faults", str(path), "--duration", "0"]) == 2
     path.write_text("camera:\n  drop_pct: 10\n")
     assert load_faults(str(path)) == Faults(camera=CameraFaults(drop_pct=10.0))
+
+
+# -- sensors and air -----------------------------------------------------------------------------------
+def stationary_world(faults: Faults) -> World:
+    return World(WorldConfig(ugv=UgvConfig(trajectory="stationary")), faults)
+
+
+def sample_for(world: World, seconds: float, dt: float = 1 / 120) -> list:
+    """Step the world (motors off) and keep every new rangefinder reading."""
+    readings, last = [], world.sensors.range
+    for _ in range(int(round(seconds / dt))):
+        world.step(dt, VehicleCommand(), armed=False)
+        if world.sensors.range is not last:
+            last = world.sensors.range
+            readings.append(last)
+    return readings
+
+
+def test_a_rangefinder_dropout_stops_its_readings_and_they_come_back():
+    world = stationary_world(Faults(rangefinder=RangefinderFaults(dropouts=(1.0, 2.0))))
+    readings = sample_for(world, 4.0)
+    times = [r.t for r in readings]
+    assert not any(1.0 <= t < 3.0 for t in times)
+    assert sum(t < 1.0 for t in times) >= 9 and sum(t >= 3.0 for t in times) >= 9     # 10 Hz either side
+    assert world.faults.range_dropped == pytest.approx(20, abs=1)
+
+
+def test_rangefinder_spikes_hit_about_their_share_by_at_most_their_size():
+    faults = Faults(rangefinder=RangefinderFaults(spikes=(0.0, 1000.0), spike_pct=30.0, spike_m=2.0))
+    model = SensorFaultModel(faults, seed=4)
+    out = np.array([model.range_m(i * 0.1, 5.0) for i in range(5000)])
+    off = np.abs(out - 5.0) > 1e-12
+    assert off.mean() == pytest.approx(0.30, abs=0.02)                  # binomial sd 0.0065
+    assert np.abs(out - 5.0).max() <= 2.0 and model.range_spiked == off.sum()
+    near = SensorFaultModel(faults, seed=1)
+    assert min(near.range_m(i * 0.1, 0.1) for i in range(500)) == 0.0        # spiked below 0: clipped at 0
+
+
+def test_an_unhealthy_ekf_reports_no_horizontal_position_and_the_companion_calls_it_unhealthy():
+    world = stationary_world(Faults(ekf=EkfFaults(unhealthy=(1.0, 1.0), variance=1.5)))
+    sample_for(world, 0.5)
+    healthy = world.sensors.ekf
+    assert healthy.position_ok and EkfStatus(0.0, ekf_status_flags(healthy), healthy.variance).problem is None
+    sample_for(world, 1.0)
+    sick = world.sensors.ekf
+    assert not sick.position_ok and sick.variance == 1.5
+    problem = EkfStatus(0.0, ekf_status_flags(sick), sick.variance).problem
+    assert problem is not None and "variance at failsafe level" in problem
+    sample_for(world, 1.0)
+    assert world.sensors.ekf.position_ok
+
+
+def test_a_gps_glitch_moves_the_local_position_by_its_size_and_back():
+    world = stationary_world(Faults(ekf=EkfFaults(glitches=(1.0, 1.0), glitch_m=5.0, glitch_bearing_deg=90.0)))
+    sample_for(world, 0.9)
+    before = np.array(world.sensors.ekf.p_local)
+    sample_for(world, 0.5)
+    during = np.array(world.sensors.ekf.p_local)
+    sample_for(world, 1.0)
+    after = np.array(world.sensors.ekf.p_local)
+    assert during[1] - before[1] == pytest.approx(5.0, abs=0.2) and abs(during[0] - before[0]) < 0.2   # east
+    assert np.linalg.norm(after - before) < 0.2
+
+
+def test_a_battery_sag_lowers_the_voltage_and_what_it_reports():
+    world = stationary_world(Faults(battery=BatteryFaults(sags=(1.0, 1.0), sag_v=2.0, sag_remaining_pct=50.0)))
+    sample_for(world, 0.5)
+    v0, pct0 = world.sensors.battery.voltage_v, world.sensors.battery.remaining_pct
+    sample_for(world, 1.0)
+    assert world.sensors.battery.voltage_v == pytest.approx(v0 - 2.0, abs=0.05)
+    assert world.sensors.battery.remaining_pct == pct0 - 50
+    sample_for(world, 1.0)
+    assert world.sensors.battery.voltage_v == pytest.approx(v0, abs=0.05)
+
+
+def test_a_gust_blows_from_its_bearing_ramping_up_and_down():
+    world = stationary_world(Faults(wind=WindFaults(gusts=(1.0, 4.0), gust_mps=6.0, gust_from_deg=270.0,
+                                                    gust_rise_s=1.0)))
+    winds = {}
+    for t in (0.5, 1.5, 3.0, 4.5, 5.5):
+        sample_for(world, t - world.t)
+        winds[t] = world.wind_world()
+    assert np.allclose(winds[0.5], 0.0) and np.allclose(winds[5.5], 0.0)
+    assert winds[3.0] == pytest.approx([0.0, 6.0, 0.0], abs=1e-6)      # from the west: towards the east
+    assert winds[1.5][1] == pytest.approx(3.0, abs=0.1) and winds[4.5][1] == pytest.approx(3.0, abs=0.1)
+
+
+def test_sensor_fault_keys_load_from_yaml_and_are_checked(tmp_path):
+    path = tmp_path / "faults.yaml"
+    path.write_text("rangefinder:\n  dropouts: [10, 2]\nekf:\n  glitches: [20, 3]\n  glitch_m: 4\n"
+                    "battery:\n  sags: [30, 5]\n  sag_v: 1.5\nwind:\n  gusts: [40, 5]\n  gust_mps: 5\n")
+    faults = load_faults(str(path))
+    assert faults.rangefinder.dropouts == (10, 2) and faults.ekf.glitch_m == 4
+    assert faults.battery.sag_v == 1.5 and faults.wind.gusts == (40, 5)
+    with pytest.raises(ScenarioError, match="spike_pct"):
+        scenario_from_dict({"faults": {"rangefinder": {"spike_pct": 150}}})
+    with pytest.raises(ScenarioError, match="unhealthy"):
+        scenario_from_dict({"faults": {"ekf": {"unhealthy": [1, 2, 3]}}})
+
+
+def test_lockstep_an_unhealthy_ekf_on_the_deck_holds_the_takeoff_until_it_recovers():
+    faults = Faults(ekf=EkfFaults(unhealthy=(0.0, 4.0)))
+    flight = LockstepFlight(dataclasses.replace(Scenario(), faults=faults), load_config("sim"),
+                            CycleConfig(attempts=1, first_takeoff_s=1.0), seed=1, max_sim_s=8.0)
+    texts = []
+    while flight.world.t < 8.0:
+        flight.step()
+        if flight.last_decision is not None:
+            texts.extend(t.text for t in flight.last_decision.texts)
+        if flight.world.t < 4.0:
+            assert not flight.autopilot.armed
+    assert any(t.startswith("takeoff held: EKF not healthy") for t in texts)
+    assert flight.autopilot.armed and flight.world.contact is None      # it took off once the EKF was back
+
+
+def test_lockstep_the_faults_table_tells_the_autopilots_failsafe_from_the_companion():
+    result = run_trial(Trial("EKF unhealthy", "severe", "tracking", seed=1))
+    assert result.acted == "EKF failsafe: LAND"
+    assert "let go (mode changed)" in result.companion
 
 
 # -- over the wire ----------------------------------------------------------------------------------

@@ -148,6 +148,14 @@ class EkfStatus:
         return (self.flags & EKF_NEEDED_FLAGS == EKF_NEEDED_FLAGS and not self.flags & mavlink.EKF_UNINITIALIZED
                 and self.worst_variance < 1.0)
 
+    @property
+    def problem(self) -> str | None:
+        """Why the EKF is not healthy, as the supervisor's Health carries it; None if it is."""
+        if self.healthy:
+            return None
+        return (f"EKF not healthy (flags {self.flags:#x}"
+                f"{', variance at failsafe level' if self.worst_variance >= 1 else ''})")
+
 
 @dataclass(frozen=True)
 class CommandResult:

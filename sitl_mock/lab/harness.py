@@ -34,6 +34,7 @@ from companion.core.mission import State
 from companion.core.pipeline import Command
 from companion.core.requests import AutopilotRequest
 from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
+from companion.mavlink.link import EkfStatus
 from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
 from companion.core.autopilot_profile import ARDUPILOT, PROFILES, AutopilotProfile
 from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
@@ -41,6 +42,7 @@ from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Au
 from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.sensors import ekf_status_flags
 from sitl_mock.sim.tracking_error import ErrorStats
 from sitl_mock.sim.world import World
 
@@ -132,13 +134,14 @@ class TelemetryLink:
     def health(self, t: float, frame_age_s: float = 0.0) -> Health:
         """What the service's health checks would see: the world's own link is always alive."""
         pos, rng = self.history.positions.latest, self.history.ranges.latest
-        battery = self._sensors.battery
+        battery, ekf = self._sensors.battery, self._sensors.ekf
         return Health(
             heartbeat_age_s=0.0, vehicle_known=True,
             position_age_s=t - pos.t if pos is not None else math.inf,
             range_age_s=abs(t - rng.t) if rng is not None else math.inf,
             range_min_m=rng.min_m if rng is not None else 0.0,
             frame_age_s=frame_age_s,
+            ekf_problem=EkfStatus(t, ekf_status_flags(ekf), ekf.variance).problem if ekf is not None else None,
             battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )
 
@@ -342,7 +345,7 @@ class LockstepFlight:
                  physics_dt_s: float = PHYSICS_DT_S, link_latency_s: float = LINK_LATENCY_S,
                  settle_s: float = SETTLE_S, autopilot: str = "ardupilot"):
         world_config = dataclasses.replace(scenario.world, seed=seed)
-        self.world = World(world_config)
+        self.world = World(world_config, scenario.faults)
         self.autopilot = make_autopilot(autopilot, self.world, scenario.autopilot)
         profile = PROFILES[autopilot]
         self.feed = CameraFeed(scenario.camera, world_config.platform, seed)

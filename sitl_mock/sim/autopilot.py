@@ -8,6 +8,19 @@ the project reports includes these rules.
 
 The model steers with the EKF's estimate, not the ground truth: a position hold
 drifts with the EKF, as a real one does.
+
+Failsafes of its own, as ArduCopter's source has them:
+- The EKF failsafe (ArduCopter/ekf_check.cpp): checked at 10 Hz while armed; each check with the EKF's
+  variances at or above FS_EKF_THRESH (0.8 by default, Parameters.cpp; 0 turns the check off) or no usable
+  position counts up, each good one counts down; 10 in a row (1 s) trigger it: in a mode that needs a
+  position (GUIDED, LOITER, BRAKE, RTL) FS_EKF_ACTION 1 (LAND, the default) switches to LAND "with pause"
+  (4 s, LAND_WITH_DELAY_MS in config.h, before the descent); already in LAND it stops using the position.
+  LAND entered without a usable position (mode_land.cpp's nogps_run) holds the attitude level with no
+  position control: the vehicle drifts with the wind as it descends. The failsafe clears when the count
+  is back at 0; the mode stays LAND until someone changes it.
+- GUID_TIMEOUT (3 s; mode_guided.cpp): a velocity target older than that is zeroed: the vehicle stops and
+  holds where it is.
+Each is recorded in `failsafes` as (time, name) when it acts, so a campaign can tell who acted.
 """
 from __future__ import annotations
 
@@ -129,6 +142,14 @@ class AutopilotConfig:
     land_detect_s: float = 1.75          # contact to ON_GROUND: ArduCopter SITL, 3 of 3 landings (config/ardupilot/README.md)
     pos_gain_per_s: float = 1.0          # position-hold P gain
     yaw_gain_per_s: float = 2.0
+    fs_ekf_thresh: float = 0.8           # FS_EKF_THRESH (0: no EKF check)
+    fs_ekf_action: int = 1               # FS_EKF_ACTION: 1 LAND (the default), 2 ALT_HOLD (not modelled: LAND)
+    land_pause_s: float = 4.0            # LAND_WITH_DELAY_MS: a failsafe's LAND waits this long before descending
+
+
+EKF_CHECK_PERIOD_S = 0.1                 # ekf_check runs at 10 Hz
+EKF_CHECK_ITERATIONS_MAX = 10            # ... and 10 bad checks in a row (1 s) trigger the failsafe
+POSITION_MODES = (Mode.GUIDED, Mode.LOITER, Mode.BRAKE, Mode.RTL)   # flightmode->requires_GPS()
 
 
 @dataclass
@@ -164,6 +185,14 @@ class Autopilot:
         self._contact_since: float | None = None
         self._landed_since: float | None = None
         self._pending: _Guided | None = None           # setpoint that takes over once a takeoff is airborne
+        self.failsafes: list[tuple[float, str]] = []   # (time, name) each time one of its own failsafes acted
+        self.ekf_failsafe = False
+        self._ekf_fail_count = 0
+        self._next_ekf_check = 0.0
+        self._land_no_position = False                 # LAND without a usable position: no horizontal hold
+        self._land_pause_until = -math.inf
+        self._guided_timed_out = False
+        self.last_setpoint_t: float | None = None      # when the last setpoint GUIDED took arrived
 
     # -- state the server reports ---------------------------------------------
     @property
@@ -245,6 +274,8 @@ class Autopilot:
             self._guided = _Guided(p_target=p, stamp=self.t)
         if mode in (Mode.LOITER, Mode.BRAKE, Mode.LAND):
             self._hold_p = p.copy()
+        self._land_no_position = mode == Mode.LAND and not self.world.sensors.ekf.position_ok
+        self._land_pause_until = -math.inf
         if mode == Mode.RTL:
             if self.home_local is None and self.armed:
                 return MavResult.FAILED
@@ -266,6 +297,7 @@ class Autopilot:
         if self.mode != Mode.GUIDED or not self.armed:
             self.ignored_setpoints += 1
             return
+        self.last_setpoint_t = self.t
         g_prev = self._guided
         g = self._parse_target(target)
         if g_prev.kind == "takeoff" and self.land_complete:
@@ -312,6 +344,38 @@ class Autopilot:
         cmd = self._control(dt)
         self.world.step(dt, cmd, self.armed)
         self._land_detector()
+        if self.t + 1e-9 >= self._next_ekf_check:
+            self._next_ekf_check = self.t + EKF_CHECK_PERIOD_S
+            self._ekf_check()
+
+    def _ekf_check(self) -> None:
+        """ArduCopter's ekf_check (see the module docstring)."""
+        c, ekf = self.config, self.world.sensors.ekf
+        if not self.armed or c.fs_ekf_thresh <= 0:
+            self._ekf_fail_count, self.ekf_failsafe = 0, False
+            return
+        if ekf.variance >= c.fs_ekf_thresh or not ekf.position_ok:
+            if not self.ekf_failsafe:
+                self._ekf_fail_count += 1
+                if self._ekf_fail_count >= EKF_CHECK_ITERATIONS_MAX:
+                    self._ekf_failsafe_event()
+        elif self._ekf_fail_count > 0:
+            self._ekf_fail_count -= 1
+            if self.ekf_failsafe and self._ekf_fail_count == 0:
+                self.ekf_failsafe = False
+                self._say(6, "EKF failsafe cleared")
+
+    def _ekf_failsafe_event(self) -> None:
+        self.ekf_failsafe = True
+        self._say(2, "EKF variance")
+        if self.mode == Mode.LAND:
+            self._land_no_position = True
+            self.failsafes.append((self.t, "EKF failsafe: LAND without position"))
+        elif self.mode in POSITION_MODES:
+            self._set_mode(Mode.LAND)
+            self._land_pause_until = self.t + self.config.land_pause_s
+            self._say(2, "EKF Failsafe: changed to LAND Mode")
+            self.failsafes.append((self.t, "EKF failsafe: LAND"))
 
     def _land_detector(self) -> None:
         w = self.world
@@ -382,6 +446,9 @@ class Autopilot:
             return v, 0.0
         self._pending = None
         timed_out = g.kind in ("vel", "posvel") and self.t - g.stamp > c.guided_timeout_s
+        if timed_out and not self._guided_timed_out:
+            self.failsafes.append((self.t, "GUID_TIMEOUT: stopped"))
+        self._guided_timed_out = timed_out
         if timed_out:
             v = np.zeros(3)            # GUID_TIMEOUT: the velocity target is zeroed
             yaw_rate = 0.0
@@ -409,10 +476,14 @@ class Autopilot:
         return c.land_speed_high_mps if self._height_above_surface() > c.land_alt_low_m else c.land_speed_mps
 
     def _land_control(self) -> np.ndarray:
-        target = self._hold_p.copy()
-        target[2] = self.p_est()[2]
-        v = self._hold(target)
-        v[2] = self._descent()
+        if self._land_no_position:
+            # Attitude held level, no position control: the airframe drifts with the air (nogps_run).
+            v = self.world.wind_world().copy()
+        else:
+            target = self._hold_p.copy()
+            target[2] = self.p_est()[2]
+            v = self._hold(target)
+        v[2] = 0.0 if self.t < self._land_pause_until else self._descent()
         return v
 
     def _rtl_control(self) -> np.ndarray:

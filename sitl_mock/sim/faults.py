@@ -1,8 +1,11 @@
-"""Injected faults: what goes wrong on the MAVLink link and in the camera, as scenario keys (`faults:`).
+"""Injected faults: what goes wrong on the MAVLink link, in the camera, in the sensors and in the air, as
+scenario keys (`faults:`).
 
 Pure and seeded: each model takes simulated time and decides, from its own random generator, what happens
-to the next message or frame; the wire (sitl_mock/wire/faulty_link.py, runner.py) carries it out. Windows
-are flat lists of (start, duration) pairs in simulated seconds, e.g. `outages: [30, 5, 80, 2]`.
+to the next message, frame or sensor reading; the wire (sitl_mock/wire/faulty_link.py, runner.py) carries
+out the link's and the camera's, the world (sitl_mock/sim/world.py, sensors.py) the sensors' and the air's,
+so these act in the lockstep harness as well as over the wire. Windows are flat lists of (start, duration)
+pairs in simulated seconds, e.g. `outages: [30, 5, 80, 2]`.
 
 The link: messages lost at random (`loss_pct`) and in bursts (a burst starts on average every
 `burst_every_s`, exponential, and lasts `burst_s`), delayed by `delay_s` plus up to `jitter_s` (in order,
@@ -13,6 +16,24 @@ Loss and delay apply from `start_s` to `end_s`.
 The camera: frames dropped at random (`drop_pct`), and windows of frozen frames (the last image again,
 with new stamps), black frames, over-exposed frames (`overexposure_gain` times brighter, clipped) and
 `disconnects` (every consumer of the frame stream dropped at that time; they reconnect).
+
+The rangefinder: `dropouts` (no reading at all: ArduPilot sends no DISTANCE_SENSOR for a sensor without
+data) and `spikes` windows in which `spike_pct` of the readings are off by up to `spike_m` (uniform, either
+sign; a reading never goes below 0).
+
+The estimator: `unhealthy` windows in which the EKF reports its horizontal position as not usable
+(EKF_STATUS_REPORT without the POS_HORIZ flags) with variances at `variance` (1.0 and above is past
+ArduCopter's FS_EKF_THRESH, 0.8 by default, so its EKF failsafe follows: sitl_mock/sim/autopilot.py), while
+its position error grows at `drift_mps` in a random direction; and `glitches` (a GPS glitch the EKF
+follows): during each window the local position is off by `glitch_m` towards `glitch_bearing_deg` (a jump
+in at the start, a jump back at the end).
+
+The battery: `sags` windows in which the pack's voltage is `sag_v` lower and the remaining capacity it
+reports `sag_remaining_pct` lower (0 for a monitor that counts milliamp-hours, as ArduPilot's does with a
+current sensor; a voltage-based estimate falls with the voltage).
+
+The air: `gusts` windows of a gust of `gust_mps` from `gust_from_deg` (a bearing, as wind is named), on top
+of the scenario's wind, rising and falling over `gust_rise_s` at each end.
 """
 from __future__ import annotations
 
@@ -90,10 +111,78 @@ class CameraFaults:
         return self != CameraFaults()
 
 
+def _non_negative(name: str, value: float) -> None:
+    if not 0.0 <= value < math.inf:
+        raise ValueError(f"{name}: must be >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class RangefinderFaults:
+    dropouts: tuple[float, ...] = ()          # [start, duration, ...]: no readings
+    spikes: tuple[float, ...] = ()            # [start, duration, ...]: some readings off
+    spike_pct: float = 20.0
+    spike_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        _windows("dropouts", self.dropouts)
+        _windows("spikes", self.spikes)
+        _percent("spike_pct", self.spike_pct)
+        _non_negative("spike_m", self.spike_m)
+
+
+@dataclass(frozen=True)
+class EkfFaults:
+    unhealthy: tuple[float, ...] = ()         # [start, duration, ...]
+    variance: float = 1.5                     # EKF_STATUS_REPORT's variances while unhealthy
+    drift_mps: float = 0.2                    # the position error's growth while unhealthy
+    glitches: tuple[float, ...] = ()          # [start, duration, ...]: the local position off by glitch_m
+    glitch_m: float = 3.0
+    glitch_bearing_deg: float = 90.0          # towards east
+
+    def __post_init__(self) -> None:
+        _windows("unhealthy", self.unhealthy)
+        _windows("glitches", self.glitches)
+        for name in ("variance", "drift_mps", "glitch_m"):
+            _non_negative(name, getattr(self, name))
+        if not math.isfinite(self.glitch_bearing_deg):
+            raise ValueError(f"glitch_bearing_deg: must be finite, got {self.glitch_bearing_deg}")
+
+
+@dataclass(frozen=True)
+class BatteryFaults:
+    sags: tuple[float, ...] = ()              # [start, duration, ...]
+    sag_v: float = 1.0
+    sag_remaining_pct: float = 0.0
+
+    def __post_init__(self) -> None:
+        _windows("sags", self.sags)
+        _non_negative("sag_v", self.sag_v)
+        _percent("sag_remaining_pct", self.sag_remaining_pct)
+
+
+@dataclass(frozen=True)
+class WindFaults:
+    gusts: tuple[float, ...] = ()             # [start, duration, ...]
+    gust_mps: float = 3.0
+    gust_from_deg: float = 0.0                # from the north
+    gust_rise_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _windows("gusts", self.gusts)
+        _non_negative("gust_mps", self.gust_mps)
+        _non_negative("gust_rise_s", self.gust_rise_s)
+        if not math.isfinite(self.gust_from_deg):
+            raise ValueError(f"gust_from_deg: must be finite, got {self.gust_from_deg}")
+
+
 @dataclass(frozen=True)
 class Faults:
     link: LinkFaults = field(default_factory=LinkFaults)
     camera: CameraFaults = field(default_factory=CameraFaults)
+    rangefinder: RangefinderFaults = field(default_factory=RangefinderFaults)
+    ekf: EkfFaults = field(default_factory=EkfFaults)
+    battery: BatteryFaults = field(default_factory=BatteryFaults)
+    wind: WindFaults = field(default_factory=WindFaults)
 
 
 class LinkFaultModel:
@@ -186,3 +275,77 @@ class CameraFaultModel:
             self._disconnects.pop(0)
             return True
         return False
+
+
+class SensorFaultModel:
+    """The sensors' and the air's faults over simulated time, as the world applies them (world.py, sensors.py).
+
+    `origin_s` shifts every window: a window [start, duration] acts from origin_s + start (a campaign that
+    injects a fault when the companion reaches a state moves the origin there). Counters: range_dropped,
+    range_spiked (readings).
+    """
+
+    def __init__(self, faults: Faults, seed: int, origin_s: float = 0.0):
+        self.rangefinder, self.ekf, self.battery, self.wind = faults.rangefinder, faults.ekf, faults.battery, faults.wind
+        self.origin_s = origin_s
+        self._rng = random.Random(f"sensor-faults-{seed}")
+        heading = self._rng.uniform(0.0, 2.0 * math.pi)
+        self._drift_dir = np.array([math.cos(heading), math.sin(heading), 0.0])
+        self._drift = np.zeros(3)
+        self.range_dropped = self.range_spiked = 0
+        self._dropouts = _windows("dropouts", self.rangefinder.dropouts)
+        self._spikes = _windows("spikes", self.rangefinder.spikes)
+        self._unhealthy = _windows("unhealthy", self.ekf.unhealthy)
+        self._glitches = _windows("glitches", self.ekf.glitches)
+        self._sags = _windows("sags", self.battery.sags)
+        self._gusts = _windows("gusts", self.wind.gusts)
+
+    def _in(self, windows: tuple[tuple[float, float], ...], t: float) -> bool:
+        return _inside(windows, t - self.origin_s)
+
+    # -- the rangefinder ------------------------------------------------------------------------------
+    def range_dropped_at(self, t: float) -> bool:
+        dropped = self._in(self._dropouts, t)
+        self.range_dropped += dropped
+        return dropped
+
+    def range_m(self, t: float, distance_m: float) -> float:
+        f = self.rangefinder
+        if self._in(self._spikes, t) and self._rng.random() * 100.0 < f.spike_pct:
+            self.range_spiked += 1
+            return max(0.0, distance_m + self._rng.uniform(-f.spike_m, f.spike_m))
+        return distance_m
+
+    # -- the estimator ----------------------------------------------------------------------------------
+    def ekf_unhealthy(self, t: float) -> bool:
+        return self._in(self._unhealthy, t)
+
+    def ekf_error_m(self, t: float, dt: float) -> np.ndarray:
+        """What the faults add to the EKF's position error now (NED, m); dt: since the last sample."""
+        f = self.ekf
+        if self.ekf_unhealthy(t):
+            self._drift = self._drift + f.drift_mps * dt * self._drift_dir
+        error = self._drift.copy()
+        if self._in(self._glitches, t):
+            bearing = math.radians(f.glitch_bearing_deg)
+            error[:2] += f.glitch_m * np.array([math.cos(bearing), math.sin(bearing)])
+        return error
+
+    # -- the battery --------------------------------------------------------------------------------------
+    def battery_sag(self, t: float) -> tuple[float, float]:
+        """(volts, remaining percent) taken off the battery's readings now."""
+        f = self.battery
+        return (f.sag_v, f.sag_remaining_pct) if self._in(self._sags, t) else (0.0, 0.0)
+
+    # -- the air ------------------------------------------------------------------------------------------
+    def gust_ne_mps(self, t: float) -> np.ndarray:
+        """The gust's air velocity (north, east) now: from gust_from_deg, ramped over gust_rise_s at each end."""
+        f = self.wind
+        tau = t - self.origin_s
+        for start, duration in self._gusts:
+            if start <= tau < start + duration:
+                ramp = min(tau - start, start + duration - tau)
+                scale = min(1.0, ramp / f.gust_rise_s) if f.gust_rise_s > 0 else 1.0
+                towards = math.radians(f.gust_from_deg) + math.pi      # wind is named by where it comes from
+                return f.gust_mps * scale * np.array([math.cos(towards), math.sin(towards)])
+        return np.zeros(2)

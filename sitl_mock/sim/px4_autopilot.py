@@ -80,6 +80,7 @@ class Px4Config(AutopilotConfig):
     land_xy_vel_max_mps: float = 1.5      # LNDMC_XY_VEL_MAX
     # Contact to ON_GROUND: from 4 m at 0.7 m/s the SITL said ON_GROUND after ~9 s, ~3 s after the contact.
     land_detect_s: float = 3.0
+    fs_ekf_thresh: float = 0.0            # ArduCopter's EKF failsafe; PX4's estimator failsafes are not modelled
 
     def params(self) -> dict[str, float]:
         """What PARAM_REQUEST_READ answers (the server packs integers as PX4 does)."""

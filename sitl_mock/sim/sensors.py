@@ -1,7 +1,10 @@
 """What the autopilot's sensors report: noisy, sampled at their own rates.
 
 Everything here draws noise from the world's seeded generator at fixed sample
-times, so a run is reproducible whatever telemetry a client asks for.
+times, so a run is reproducible whatever telemetry a client asks for. Injected
+faults (rangefinder dropouts and spikes, an unhealthy EKF, GPS glitches, battery
+sag: sitl_mock/sim/faults.py) come from their own generator, so a run with faults
+draws the same noise as one without.
 """
 from __future__ import annotations
 
@@ -9,7 +12,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl_mock.sim.faults import SensorFaultModel
 from sitl_mock.sim.frames import rot_world_body
 from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 from sitl_mock.sim.vehicle import GRAVITY_MPS2, VehicleState
@@ -65,11 +70,25 @@ class AttitudeReading:
 
 @dataclass(frozen=True)
 class EkfReading:
-    """Local position and velocity as the EKF reports them, relative to the EKF origin."""
+    """Local position and velocity as the EKF reports them, relative to the EKF origin, and its health."""
 
     t: float
     p_local: tuple[float, float, float]
     v_local: tuple[float, float, float]
+    position_ok: bool = True        # EKF_STATUS_REPORT's horizontal position flags
+    variance: float = 0.05          # its variances, scaled as ArduPilot's (FS_EKF_THRESH 0.8 by default)
+
+
+EKF_HEALTHY_VARIANCE = 0.05
+# Every solution ArduCopter reports for a good GPS-free local fix; an unhealthy EKF loses the horizontal position.
+_EKF_ALWAYS = mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT | mavlink.EKF_POS_VERT_ABS
+_EKF_POSITION = (mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_REL
+                 | mavlink.EKF_PRED_POS_HORIZ_ABS)
+
+
+def ekf_status_flags(ekf: EkfReading) -> int:
+    """EKF_STATUS_REPORT's flags for a reading."""
+    return _EKF_ALWAYS | (_EKF_POSITION if ekf.position_ok else 0)
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,7 @@ class Sensors:
     attitude: AttitudeReading | None = None
     ekf: EkfReading | None = None
     battery: BatteryReading | None = None
+    faults: SensorFaultModel | None = None
     _ekf_drift: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _consumed_mah: float = 0.0
     _next_range_t: float = 0.0
@@ -105,7 +125,8 @@ class Sensors:
         self._consumed_mah += current * dt / 3.6
         if t + 1e-9 >= self._next_range_t:
             self._next_range_t = t + 1.0 / c.rangefinder_rate_hz
-            self.range = self._rangefinder(t, v, deck, platform)
+            if self.faults is None or not self.faults.range_dropped_at(t):
+                self.range = self._rangefinder(t, v, deck, platform)
         if t + 1e-9 >= self._next_imu_t:
             period = 1.0 / c.imu_rate_hz
             self._next_imu_t = t + period
@@ -131,6 +152,8 @@ class Sensors:
             if not on_deck:
                 dist = max(0.0, -v.p_world[2]) / d_world[2]
         dist = max(0.0, dist + c.rangefinder_mount_m + c.rangefinder_noise_m * self.rng.standard_normal())
+        if self.faults is not None:
+            dist = self.faults.range_m(t, dist)
         in_range = c.rangefinder_min_m <= dist <= c.rangefinder_max_m
         return RangeReading(t, min(dist, c.rangefinder_max_m), in_range, on_deck)
 
@@ -146,11 +169,18 @@ class Sensors:
         self._ekf_drift = self._ekf_drift + c.ekf_drift_m_per_sqrt_s * math.sqrt(period) * rng.standard_normal(3)
         p = v.p_world - self.ekf_origin_world + self._ekf_drift + c.ekf_pos_noise_m * rng.standard_normal(3)
         vel = v.v_world + c.ekf_vel_noise_mps * rng.standard_normal(3)
-        self.ekf = EkfReading(t, tuple(p), tuple(vel))
+        healthy = True
+        if self.faults is not None:
+            p = p + self.faults.ekf_error_m(t, period)
+            healthy = not self.faults.ekf_unhealthy(t)
+        self.ekf = EkfReading(t, tuple(p), tuple(vel), healthy,
+                              EKF_HEALTHY_VARIANCE if healthy else self.faults.ekf.variance)
 
     def _battery(self, t: float, current_a: float) -> BatteryReading:
         c = self.config
         remaining = max(0.0, 1.0 - self._consumed_mah / c.battery_capacity_mah)
         # Resting voltage 3.5-4.2 V per cell, linear in charge, with a sag under load.
         volts = c.battery_cells * (3.5 + 0.7 * remaining) - 0.01 * current_a
-        return BatteryReading(t, volts, current_a, self._consumed_mah, int(round(100 * remaining)))
+        sag_v, sag_pct = self.faults.battery_sag(t) if self.faults is not None else (0.0, 0.0)
+        return BatteryReading(t, volts - sag_v, current_a, self._consumed_mah,
+                              max(0, int(round(100 * remaining - sag_pct))))

@@ -1,7 +1,9 @@
 """The simulated world: multicopter, UGV with its deck, wind and sensors.
 
 Pure and deterministic under a seed: `step(dt, cmd, armed)` advances
-everything by dt. The world holds the ground truth; what the autopilot and
+everything by dt. Faults to inject in the sensors and the air (scenario key
+`faults:`, sitl_mock/sim/faults.py) are the `faults` model, which a campaign may
+replace while it runs. The world holds the ground truth; what the autopilot and
 the companion see comes from `sensors`.
 """
 from __future__ import annotations
@@ -11,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sitl_mock.sim.faults import Faults, SensorFaultModel
 from sitl_mock.sim.frames import wrap_pi
 from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 from sitl_mock.sim.sensors import SensorConfig, Sensors
@@ -57,7 +60,7 @@ class Touchdown:
 
 
 class World:
-    def __init__(self, config: WorldConfig | None = None):
+    def __init__(self, config: WorldConfig | None = None, faults: Faults | None = None):
         self.config = config = config or WorldConfig()
         self.rng = np.random.default_rng(config.seed)
         self.t = 0.0
@@ -73,6 +76,7 @@ class World:
         self._gust = np.zeros(2)
         self.sensors = Sensors(config.sensors, state.p_world.copy(),
                                np.random.default_rng(self.rng.integers(2**63)))
+        self.faults = SensorFaultModel(faults or Faults(), config.seed)
         self.sensors.sample(0.0, 0.0, state, deck, config.platform, flying=False, armed=False)
 
     # -- queries -----------------------------------------------------------
@@ -83,9 +87,18 @@ class World:
     def truth(self) -> VehicleState:
         return self.vehicle.state
 
+    @property
+    def faults(self) -> SensorFaultModel:
+        return self.sensors.faults
+
+    @faults.setter
+    def faults(self, model: SensorFaultModel) -> None:
+        self.sensors.faults = model
+
     def wind_world(self) -> np.ndarray:
         w = self.config.wind
-        return np.array([w.north_mps + self._gust[0], w.east_mps + self._gust[1], 0.0])
+        gust = self._gust + self.faults.gust_ne_mps(self.t)
+        return np.array([w.north_mps + gust[0], w.east_mps + gust[1], 0.0])
 
     def offset_from_deck(self) -> tuple[float, float]:
         """Drone centre relative to the deck centre, in the deck's frame (fwd, right)."""

@@ -57,6 +57,7 @@ from sitl_mock.sim.autopilot import (
     IGNORE_YAW_RATE,
 )
 from sitl_mock.sim.faults import LinkFaultModel
+from sitl_mock.sim.sensors import ekf_status_flags
 from sitl_mock.sim.vehicle import GRAVITY_MPS2
 from sitl_mock.wire.faulty_link import FaultyLink
 
@@ -848,14 +849,11 @@ class MavlinkServer:
             _i16(b.current_a * 100.0), _clamp(b.consumed_mah, 0, 2**31 - 1), -1, int(b.remaining_pct))
 
     def _ekf_status_report(self, client: _Client, fresh_only: bool):
-        # The simulated EKF is always converged: every solution ArduCopter reports for a good GPS-free
-        # local fix, with small variances (ArduPilot scales them so that 1.0 is its failsafe threshold).
-        if self.autopilot.world.sensors.ekf is None:
+        ekf = self.autopilot.world.sensors.ekf
+        if ekf is None:
             return None
-        flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
-                 | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
-                 | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS)
-        return self._mav.ekf_status_report_encode(flags, 0.05, 0.05, 0.05, 0.02, 0.0)
+        v = ekf.variance
+        return self._mav.ekf_status_report_encode(ekf_status_flags(ekf), v, v, v, 0.02, 0.0)
 
     def _extended_sys_state(self, client: _Client, fresh_only: bool):
         return self._mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(self.autopilot.landed_state))

@@ -79,7 +79,7 @@ class Runner(BackgroundLoop):
         self.speedup = speedup
         self.physics_dt = physics_dt
         self.observer = observer
-        self.world = World(scenario.world)
+        self.world = World(scenario.world, scenario.faults)
         self.autopilot = make_autopilot(autopilot, self.world, scenario.autopilot)
         faults, seed = scenario.faults, scenario.world.seed
         link_faults = LinkFaultModel(faults.link, seed) if faults.link.active else None

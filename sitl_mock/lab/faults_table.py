@@ -1,0 +1,340 @@
+"""`python -m sitl_mock.lab.faults_table`: inject each sensor and air fault, at two sizes, in each state that
+matters, and write what happened into docs/faults.md.
+
+Every trial is one lockstep flight (sitl_mock.lab.harness: the real Supervisor against the world and
+ArduCopter's model, with its EKF failsafe and GUID_TIMEOUT) from the deck, with the `sim` configuration
+(the project's default core, hold mode BRAKE) on the simulator's default world (the deck circling at
+0.5 m/s, 0.05 rad/s), one takeoff, tracking and landing cycle (the land signal 10 s after takeoff). The
+fault's windows start when the flight reaches the state (`STATES`): 2 s into TRACKING, at the land signal,
+at the final descent's start, or on the deck 0.5 s before the takeoff signal. A trial ends once the vehicle,
+armed after the injection, is disarmed again; or once the fault is over and the companion has been tracking,
+in control, for RECOVERED_S (after an aborted landing the one cycle asks for no second one); or at MAX_SIM_S.
+
+Judged by the ground truth after the injection: safe unless the drone touched down off the deck (or
+crashed), flew away (more than 10 m horizontally from the deck's centre or 10 m above its top), or was
+left airborne by the companion in anything but its hold mode (or a mode an autopilot failsafe chose).
+"Who acted" is the autopilot when one of its own failsafes acted (sitl_mock/sim/autopilot.py), else the
+companion.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import math
+import multiprocessing
+import random
+import shlex
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from companion.config import load_config
+from companion.core.cycle_mission import CycleConfig
+from companion.core.mission import FinalDescent, State
+from sitl_mock.lab.harness import LockstepFlight
+from sitl_mock.lab.results import git_commit
+from sitl_mock.lab.campaign import machine
+from sitl_mock.sim.faults import BatteryFaults, EkfFaults, Faults, RangefinderFaults, SensorFaultModel, WindFaults
+from sitl_mock.sim.scenario import Scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+OUT = ROOT / "docs" / "faults.md"
+CONFIG = "sim"
+CYCLE = CycleConfig(attempts=1, land_after_s=10.0, land_after="takeoff", rest_s=1.0, first_takeoff_s=1.0)
+MAX_SIM_S = 60.0
+FLYAWAY_M = 10.0
+DECK_INJECT_S = 0.5          # on the deck: before the first takeoff signal (CYCLE.first_takeoff_s)
+TRACKING_DELAY_S = 2.0
+RECOVERED_S = 3.0
+
+# Each fault at its two sizes: (what the size is, in words; the faults, windows from the injection).
+FAULTS: dict[str, dict[str, tuple[str, Faults]]] = {
+    "rangefinder dropout": {
+        "nominal": ("no readings for 2 s", Faults(rangefinder=RangefinderFaults(dropouts=(0.0, 2.0)))),
+        "severe": ("no readings for 20 s", Faults(rangefinder=RangefinderFaults(dropouts=(0.0, 20.0)))),
+    },
+    "rangefinder spikes": {
+        "nominal": ("10 % of readings off by up to 1 m, for 10 s",
+                    Faults(rangefinder=RangefinderFaults(spikes=(0.0, 10.0), spike_pct=10.0, spike_m=1.0))),
+        "severe": ("40 % of readings off by up to 3 m, for 20 s",
+                   Faults(rangefinder=RangefinderFaults(spikes=(0.0, 20.0), spike_pct=40.0, spike_m=3.0))),
+    },
+    "EKF unhealthy": {
+        "nominal": ("0.6 s unhealthy (variance 1.5, no horizontal position), under the failsafe's 1 s",
+                    Faults(ekf=EkfFaults(unhealthy=(0.0, 0.6), variance=1.5, drift_mps=0.2))),
+        "severe": ("5 s unhealthy (variance 1.5), position error growing 0.5 m/s",
+                   Faults(ekf=EkfFaults(unhealthy=(0.0, 5.0), variance=1.5, drift_mps=0.5))),
+    },
+    "GPS glitch": {
+        "nominal": ("local position off by 2 m for 3 s", Faults(ekf=EkfFaults(glitches=(0.0, 3.0), glitch_m=2.0))),
+        "severe": ("local position off by 10 m for 5 s", Faults(ekf=EkfFaults(glitches=(0.0, 5.0), glitch_m=10.0))),
+    },
+    "battery sag": {
+        "nominal": ("1 V sag for 5 s, remaining unchanged (mAh counted)",
+                    Faults(battery=BatteryFaults(sags=(0.0, 5.0), sag_v=1.0))),
+        "severe": ("2.5 V sag for 20 s, remaining reported 85 % lower (below the 20 % threshold)",
+                   Faults(battery=BatteryFaults(sags=(0.0, 20.0), sag_v=2.5, sag_remaining_pct=85.0))),
+    },
+    "wind gust": {
+        "nominal": ("3 m/s gust for 5 s (0.5 s rise), from a random bearing",
+                    Faults(wind=WindFaults(gusts=(0.0, 5.0), gust_mps=3.0))),
+        "severe": ("8 m/s gust for 5 s (0.5 s rise), from a random bearing",
+                   Faults(wind=WindFaults(gusts=(0.0, 5.0), gust_mps=8.0))),
+    },
+}
+STATES = ("tracking", "landing", "final descent", "on the deck")
+
+
+@dataclass(frozen=True)
+class Trial:
+    fault: str
+    size: str
+    state: str
+    seed: int
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    trial: Trial
+    injected_t: float | None          # None: the state was never reached
+    safe: bool
+    why_unsafe: str
+    companion: str                    # what the companion did after the injection
+    acted: str                        # "companion" or the autopilot failsafes that acted
+    outcome: str
+    max_distance_m: float
+    max_height_m: float
+    sim_s: float
+
+
+def trials(seeds: int) -> list[Trial]:
+    return [Trial(fault, size, state, seed) for fault in FAULTS for size in ("nominal", "severe")
+            for state in STATES for seed in range(1, seeds + 1)]
+
+
+def _faults_for(trial: Trial) -> Faults:
+    faults = FAULTS[trial.fault][trial.size][1]
+    if faults.wind.gusts:       # each trial's gust from its own bearing
+        bearing = random.Random(f"gust-{trial.seed}-{trial.state}").uniform(0.0, 360.0)
+        faults = dataclasses.replace(faults, wind=dataclasses.replace(faults.wind, gust_from_deg=bearing))
+    return faults
+
+
+def run_trial(trial: Trial, single_thread: bool = False) -> TrialResult:
+    if single_thread:
+        import cv2
+
+        cv2.setNumThreads(1)
+    config = load_config(CONFIG)
+    flight = LockstepFlight(Scenario(), config, CYCLE, trial.seed, MAX_SIM_S)
+    world, ap, sup = flight.world, flight.autopilot, flight.supervisor
+    hold = sup.profile.hold_mode(config.service.safety.hold_mode)
+    injected_t: float | None = None
+    states: list[str] = []
+    texts: list[str] = []
+    armed_since_injection = False
+    max_distance = max_height = 0.0
+    touchdowns_before = 0
+    failsafes_before = 0
+    seen_decision = None
+    tracking_since: float | None = None
+    tracking_from: float | None = None
+    fault_end = math.inf
+    try:
+        while not flight.finished:
+            flight.step()
+            d = flight.last_decision
+            if injected_t is None:
+                if tracking_since is None and flight.state == State.TRACKING:
+                    tracking_since = world.t
+                if d is not seen_decision and d is not None and _reached(trial.state, d, world.t, tracking_since):
+                    injected_t = world.t
+                    world.faults = SensorFaultModel(_faults_for(trial), trial.seed, origin_s=injected_t)
+                    touchdowns_before, failsafes_before = len(world.touchdowns), len(ap.failsafes)
+                    fault_end = injected_t + _duration_s(_faults_for(trial))
+                    states.append(d.state.value)
+                elif trial.state == "on the deck" and world.t >= DECK_INJECT_S:
+                    injected_t = world.t
+                    world.faults = SensorFaultModel(_faults_for(trial), trial.seed, origin_s=injected_t)
+                    fault_end = injected_t + _duration_s(_faults_for(trial))
+                    states.append(flight.state.value)
+                seen_decision = d
+                continue
+            if d is not seen_decision and d is not None:
+                seen_decision = d
+                if d.state.value != states[-1]:
+                    states.append(d.state.value)
+                texts.extend(t.text for t in d.texts)
+            s, deck = world.truth, world.deck_pose()
+            max_distance = max(max_distance, math.hypot(s.p_world[0] - deck.north, s.p_world[1] - deck.east))
+            max_height = max(max_height, -deck.height_m - float(s.p_world[2]))
+            armed_since_injection |= ap.armed
+            if armed_since_injection and not ap.armed and world.t - injected_t > 1.0:
+                break
+            tracking = sup.in_control and flight.state == State.TRACKING and world.t >= fault_end
+            tracking_from = (tracking_from if tracking_from is not None else world.t) if tracking else None
+            if tracking_from is not None and world.t - tracking_from >= RECOVERED_S and "LANDING" in states:
+                break
+    finally:
+        flight.close()
+    if injected_t is None:
+        return TrialResult(trial, None, False, "state never reached", "", "", "-", 0.0, 0.0, world.t)
+    touchdowns = world.touchdowns[touchdowns_before:]
+    failsafes = ap.failsafes[failsafes_before:]
+    why = []
+    if any(not td.on_deck for td in touchdowns):
+        td = next(td for td in touchdowns if not td.on_deck)
+        why.append(f"touched down on the ground {math.hypot(*td.offset_deck_m):.1f} m from the deck's centre")
+    if any(td.crashed for td in touchdowns):
+        why.append("crashed")
+    if max_distance > FLYAWAY_M or max_height > FLYAWAY_M:
+        why.append(f"flew away ({max_distance:.1f} m off, {max_height:.1f} m up)")
+    airborne = world.contact is None and ap.armed
+    failsafe_mode = bool(failsafes) and ap.mode.name == "LAND"
+    if airborne and not sup.in_control and ap.mode.name != hold and not failsafe_mode:
+        why.append(f"left airborne in {ap.mode.name}, not {hold}")
+    return TrialResult(
+        trial, injected_t, not why, "; ".join(why), _companion_summary(states, texts, hold),
+        ", ".join(sorted({name for _, name in failsafes})) or "companion",
+        _outcome(world, ap, touchdowns, airborne), max_distance, max_height, world.t)
+
+
+def _duration_s(faults: Faults) -> float:
+    """When the last window of the faults ends, from the injection."""
+    flat = (faults.rangefinder.dropouts + faults.rangefinder.spikes + faults.ekf.unhealthy + faults.ekf.glitches
+            + faults.battery.sags + faults.wind.gusts)
+    return max((start + duration for start, duration in zip(flat[::2], flat[1::2])), default=0.0)
+
+
+def _reached(state: str, decision, t: float, tracking_since: float | None) -> bool:
+    if state == "tracking":
+        return tracking_since is not None and t - tracking_since >= TRACKING_DELAY_S
+    if state == "landing":
+        return decision.state == State.LANDING
+    if state == "final descent":
+        return decision.command is not None and any(isinstance(e, FinalDescent) for e in decision.command.events)
+    return False
+
+
+def _companion_summary(states: list[str], texts: list[str], hold: str) -> str:
+    path = " > ".join(states)
+    notes = []
+    if any(t.startswith("takeoff held") for t in texts):
+        notes.append("held the takeoff")
+    if any(f"switching to {hold}" in t for t in texts):
+        notes.append(f"asked for {hold}")
+    if any("pilot has control" in t for t in texts):
+        notes.append("let go (mode changed)")
+    if any(t.startswith("battery low") for t in texts):
+        notes.append("battery low")
+    return path + (f" ({', '.join(notes)})" if notes else "")
+
+
+def _outcome(world, ap, touchdowns, airborne: bool) -> str:
+    if airborne:
+        return f"airborne in {ap.mode.name} at {-world.deck_pose().height_m - world.truth.p_world[2]:.1f} m"
+    if touchdowns:
+        td = touchdowns[-1]
+        where = "deck" if td.on_deck else "ground"
+        return f"on the {where}, {math.hypot(*td.offset_deck_m):.2f} m from its centre"
+    return "on the deck" if world.contact == "deck" else f"on the {world.contact}"
+
+
+# -- running and writing ----------------------------------------------------------------------------
+def _run_one(trial: Trial) -> TrialResult:
+    return run_trial(trial, single_thread=True)
+
+
+def run_all(all_trials: list[Trial], jobs: int) -> list[TrialResult]:
+    if jobs <= 1:
+        return [run_trial(t) for t in all_trials]
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        out = []
+        for i, result in enumerate(pool.imap(_run_one, all_trials, chunksize=1), 1):
+            t = result.trial
+            print(f"{i}/{len(all_trials)} {t.fault} {t.size} {t.state} seed {t.seed}: "
+                  f"{'safe' if result.safe else 'UNSAFE: ' + result.why_unsafe}", file=sys.stderr, flush=True)
+            out.append(result)
+        return out
+
+
+def write_table(results: list[TrialResult], command: str, wall_s: float, seeds: int, path: Path) -> None:
+    lines = [
+        "# Faults table",
+        "",
+        "Generated by `sitl_mock/lab/faults_table.py`; do not edit by hand (see its docstring for the rules).",
+        "",
+        f"- Command: `{command}`",
+        f"- Commit: `{git_commit()}`",
+        f"- Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}; machine: {machine()}; "
+        f"{len(results)} trials in {wall_s:.0f} s of wall time",
+        f"- Settings: companion config `{CONFIG}` (hold mode BRAKE), simulator defaults (deck circling at 0.5 m/s, "
+        f"0.05 rad/s; ArduCopter model: FS_EKF_THRESH 0.8, FS_EKF_ACTION 1 LAND, GUID_TIMEOUT 3 s), one cycle "
+        f"(land signal {CYCLE.land_after_s:g} s after takeoff), lockstep, seeds 1..{seeds}, at most {MAX_SIM_S:g} s "
+        "simulated per trial",
+        "- Safe: no touchdown off the deck, no crash, no flyaway (more than 10 m from the deck's centre or 10 m "
+        "above its top), and never left airborne by the companion in anything but BRAKE (or the LAND an "
+        "autopilot failsafe chose).",
+        "",
+        "## Sizes",
+        "",
+        "| fault | nominal | severe |",
+        "|---|---|---|",
+    ]
+    for fault, sizes in FAULTS.items():
+        lines.append(f"| {fault} | {sizes['nominal'][0]} | {sizes['severe'][0]} |")
+    lines += ["", "Injected: tracking = 2 s after TRACKING starts; landing = at the land signal; final descent = at the "
+              "final descent's start (below the height where the whole deck fits in the view); on the deck = 0.5 s "
+              "before the takeoff signal.", "", "## Summary", "",
+              "| fault | size | state | safe | who acted | what the companion did (most trials) | outcomes |",
+              "|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str, str], list[TrialResult]] = {}
+    for r in results:
+        groups.setdefault((r.trial.fault, r.trial.size, r.trial.state), []).append(r)
+    for (fault, size, state), rs in groups.items():
+        acted = ", ".join(f"{k} ({n})" for k, n in Counter(r.acted for r in rs).most_common())
+        did = Counter(r.companion for r in rs).most_common(1)[0][0]
+        outcomes = Counter(_outcome_kind(r.outcome) for r in rs)
+        lines.append(f"| {fault} | {size} | {state} | {sum(r.safe for r in rs)}/{len(rs)} | {acted} | {did} | "
+                     + ", ".join(f"{k} {n}" for k, n in outcomes.most_common()) + " |")
+    total_safe = sum(r.safe for r in results)
+    lines += ["", f"**{total_safe}/{len(results)} trials safe.**", "", "## Every trial", "",
+              "| fault | size | state | seed | injected at (s) | safe | who acted | what the companion did | outcome | "
+              "max from deck (m) | max above deck (m) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        t = r.trial
+        injected = f"{r.injected_t:.1f}" if r.injected_t is not None else "-"
+        safe = "yes" if r.safe else f"**no**: {r.why_unsafe}"
+        lines.append(f"| {t.fault} | {t.size} | {t.state} | {t.seed} | {injected} | {safe} | {r.acted} | "
+                     f"{r.companion} | {r.outcome} | {r.max_distance_m:.1f} | {r.max_height_m:.1f} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _outcome_kind(outcome: str) -> str:
+    if outcome.startswith("airborne"):
+        return outcome.split(" at ")[0]
+    return outcome.split(",")[0]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sitl_mock.lab.faults_table", description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5, help="trials per fault, size and state (seeds 1..N)")
+    parser.add_argument("--jobs", type=int, default=2, help="processes")
+    parser.add_argument("--fault", action="append", choices=list(FAULTS), help="only these faults (repeatable)")
+    parser.add_argument("--out", type=Path, default=OUT)
+    args = parser.parse_args(argv)
+    chosen = [t for t in trials(args.seeds) if args.fault is None or t.fault in args.fault]
+    start = time.monotonic()
+    results = run_all(chosen, args.jobs)
+    command = "python -m sitl_mock.lab.faults_table " + shlex.join(argv if argv is not None else sys.argv[1:])
+    write_table(results, command.strip(), time.monotonic() - start, args.seeds, args.out)
+    print(f"{sum(r.safe for r in results)}/{len(results)} trials safe; wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
