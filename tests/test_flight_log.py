@@ -2,7 +2,10 @@ import csv
 import json
 import math
 import os
+import subprocess
+import sys
 from datetime import datetime
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,3 +217,36 @@ def test_recording_folders_are_checked_up_front(tmp_path):
         Recorder(tmp_path / "file", 1000)
     with pytest.raises(RecordingError, match="not a recording"):
         list(read_recording(tmp_path / "nowhere"))
+
+
+# A flight log written by its own process, which says on stdout which row it has just written.
+_WRITER = """
+import sys
+from datetime import datetime
+from companion.flight_log import FlightLog
+from tests.test_flight_log import TELEMETRY, command
+log = FlightLog(sys.argv[1], 10_000_000, 100_000_000)
+print(log.start_flight(datetime(2024, 5, 17)), flush=True)
+i = 0
+while True:
+    i += 1
+    log.write(command(i / 60.0), TELEMETRY)
+    print(i, flush=True)
+"""
+
+
+def test_kill_9_loses_no_row_the_log_had_written(tmp_path):
+    # At 60 rows a second (a frame each), a policy that kept rows in a buffer (Python's 8 KB is about 30 of
+    # them) would lose up to half a second of rows here; the log flushes each row to the OS, which keeps it
+    # when the process is killed.
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        path = Path(proc.stdout.readline().strip())
+        for _ in range(200):
+            written = int(proc.stdout.readline())
+    finally:
+        proc.kill()
+        proc.wait(5)
+    _, rows = read_rows(path)
+    assert len(rows) >= written and float(rows[written - 1]["t"]) == pytest.approx(written / 60.0)

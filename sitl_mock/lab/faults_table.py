@@ -47,6 +47,9 @@ OUT = ROOT / "docs" / "faults.md"
 CONFIG = "sim"
 CYCLE = CycleConfig(attempts=1, land_after_s=10.0, land_after="takeoff", rest_s=1.0, first_takeoff_s=1.0)
 MAX_SIM_S = 60.0
+# The camera at 30 Hz instead of the simulator's 60: the table's 240 trials share 2 cores with other work, and
+# 30 Hz halves the rendering and detection. It is no kinder: the companion gets half the measurements.
+CAMERA_HZ = 30.0
 FLYAWAY_M = 10.0
 DECK_INJECT_S = 0.5          # on the deck: before the first takeoff signal (CYCLE.first_takeoff_s)
 TRACKING_DELAY_S = 2.0
@@ -133,7 +136,9 @@ def run_trial(trial: Trial, single_thread: bool = False) -> TrialResult:
         cv2.setNumThreads(1)
     wall0 = time.perf_counter()
     config = load_config(CONFIG)
-    flight = LockstepFlight(Scenario(), config, CYCLE, trial.seed, MAX_SIM_S)
+    scenario = Scenario()
+    scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=CAMERA_HZ))
+    flight = LockstepFlight(scenario, config, CYCLE, trial.seed, MAX_SIM_S)
     world, ap, sup = flight.world, flight.autopilot, flight.supervisor
     hold = sup.profile.hold_mode(config.service.safety.hold_mode)
     injected_t: float | None = None
@@ -300,7 +305,8 @@ def write_table(results: list[TrialResult], command: str, seeds: int, path: Path
         f"- Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}; machine: {machine()}; "
         f"{len(results)} trials, {sum(r.sim_s for r in results):.0f} s simulated in "
         f"{sum(r.wall_s for r in results):.0f} s of process time (summed over the trials; load average {load})",
-        f"- Settings: companion config `{CONFIG}` (hold mode BRAKE), simulator defaults (deck circling at 0.5 m/s, "
+        f"- Settings: companion config `{CONFIG}` (hold mode BRAKE), simulator defaults but the camera at "
+        f"{CAMERA_HZ:g} Hz (deck circling at 0.5 m/s, "
         f"0.05 rad/s; ArduCopter model: FS_EKF_THRESH 0.8, FS_EKF_ACTION 1 LAND, GUID_TIMEOUT 3 s), one cycle "
         f"(land signal {CYCLE.land_after_s:g} s after takeoff), lockstep, seeds 1..{seeds}, at most {MAX_SIM_S:g} s "
         "simulated per trial",
