@@ -31,6 +31,7 @@ prediction:                     # section 3.3.2
   r: 0.01                       # (differs) measurement variance, m^2 (about 0.1 m std)
   gate_sigma: 4.0               # (differs) reject outliers beyond 4 sigma
   reset_after_s: 1.0            # (differs) re-initialise on re-acquisition after a 1 s loss
+  frame_jump_m: 0.5             # (differs) the EKF frame stepped (a GPS glitch, a reset): move the estimate with it
 control:                        # section 3.3.1, eq. 7: the paper's law and gains
   kp_q: 0.7
   kp_t: 0.002

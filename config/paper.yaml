@@ -31,6 +31,7 @@ prediction:                     # section 3.3.2
   r: 2.0                        # eq. 10: R = 2 I
   gate_sigma: 0.0
   reset_after_s: 0.0
+  frame_jump_m: 0.0
 control:                        # section 3.3.1, eq. 7
   kp_q: 0.7
   kp_t: 0.002

@@ -76,7 +76,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="override the scenario's random seed")
     parser.add_argument("--faults", metavar="YAML",
                         help="faults to inject (link: loss, bursts, delay, outages, garbage; camera: dropped, "
-                             "frozen, black, over-exposed frames, disconnects), replacing the scenario's "
+                             "frozen, black, over-exposed frames, disconnects; rangefinder: dropouts, spikes; "
+                             "ekf: unhealthy, glitches; battery: sags; wind: gusts), replacing the scenario's "
                              "`faults:` (sitl_mock/sim/faults.py)")
     add_autopilot_argument(parser)
 

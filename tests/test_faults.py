@@ -232,6 +232,14 @@ def test_lockstep_an_unhealthy_ekf_on_the_deck_holds_the_takeoff_until_it_recove
     assert flight.autopilot.armed and flight.world.contact is None      # it took off once the EKF was back
 
 
+def test_lockstep_a_10_m_gps_glitch_during_the_landing_still_lands_on_the_deck():
+    # The local position steps 10 m east at the land signal and back 5 s later: the platform estimate moves
+    # with the frame (prediction.frame_jump_m), so the controller keeps flying the deck the camera sees.
+    result = run_trial(Trial("GPS glitch", "severe", "landing", seed=1))
+    assert result.safe and result.outcome.startswith("on the deck")
+    assert result.companion == "LANDING > LANDED" and result.max_distance_m < 1.0
+
+
 def test_lockstep_the_faults_table_tells_the_autopilots_failsafe_from_the_companion():
     result = run_trial(Trial("EKF unhealthy", "severe", "tracking", seed=1))
     assert result.acted == "EKF failsafe: LAND"

@@ -109,3 +109,14 @@ def test_the_acceleration_model_needs_the_white_noise_process_model():
         PredictionConfig(motion_model="constant_acceleration", q_model="constant")
     with pytest.raises(ValueError, match="motion_model"):
         PredictionConfig(motion_model="turning")
+
+
+def test_a_shift_of_the_world_frame_moves_the_estimate_and_later_measurements_agree():
+    p = PlatformPredictor(DEFAULT)
+    for k in range(20):
+        p.update(k * 0.05, (1.0 + 0.5 * k * 0.05, 2.0))
+    before = p.estimate(1.0)
+    p.shift(0.0, 10.0)                                  # the EKF's frame stepped 10 m east
+    after = p.estimate(1.0)
+    assert after.p_world[1] - before.p_world[1] == pytest.approx(10.0) and after.v_world == before.v_world
+    assert p.update(1.0, (1.0 + 0.5 * 1.0, 12.0))       # the next measurement, in the new frame: not gated out

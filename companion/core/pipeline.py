@@ -105,6 +105,7 @@ class Pipeline:
         self._final_entry_m = whole_deck_fits_below_m(config.camera, config.platform_size_m, math.pi / 4) \
             if config.mission.final_descent else 0.0
         self._search_box: tuple[float, float, float, float] | None = None     # where to look for the deck first
+        self._last_local: tuple[float, tuple[float, float, float]] | None = None   # (t, p_local) of the last step
 
     @property
     def state(self) -> State:
@@ -116,6 +117,9 @@ class Pipeline:
         self._t_prev = obs.t
         height = height_above_deck(c.height, tel.range_m, tel.range_age_s, tel.roll, tel.pitch, tel.alt_above_home_m,
                                    tel.range_min_m)
+        jump = self._frame_jump(obs.t, tel)
+        if jump is not None:
+            self.predictor.shift(*jump)
 
         detection = obs.detection
         if detection is None and obs.frame is not None:
@@ -186,6 +190,18 @@ class Pipeline:
         yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
         return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
                        measurement, estimate, error, height)
+
+    def _frame_jump(self, t: float, tel: Telemetry) -> tuple[float, float] | None:
+        """How far the local position stepped since the last step beyond what its velocity explains, if more
+        than prediction.frame_jump_m: the EKF's frame moved (a GPS glitch followed, or a reset)."""
+        limit, last = self.config.prediction.frame_jump_m, self._last_local
+        self._last_local = (t, tel.p_local) if tel.p_local is not None else None
+        if limit <= 0 or last is None or tel.p_local is None or tel.v_local is None:
+            return None
+        dt = max(t - last[0], 0.0)
+        d_north = tel.p_local[0] - last[1][0] - tel.v_local[0] * dt
+        d_east = tel.p_local[1] - last[1][1] - tel.v_local[1] * dt
+        return (d_north, d_east) if math.hypot(d_north, d_east) > limit else None
 
     def _yaw_rate(self, detection: Detection | None, height: HeightEstimate | None, tel: Telemetry) -> float:
         """Heading alignment: towards the nearest side of the deck, from its tags (else its outline)."""

@@ -8,8 +8,12 @@ step 0.1 s, path time 0.1 s (so the path holds the current position and one
 prediction 0.1 s ahead), Q = 2 I and R = 2 I (eq. 10). The filter runs on
 the real time between measurements. Optional robustness (default config):
 a principled process noise (filterpy's discrete white-noise model, scaled by
-the time step), gating of outliers by their Mahalanobis distance, and a reset
-when the platform is re-acquired after a loss.
+the time step), gating of outliers by their Mahalanobis distance, a reset
+when the platform is re-acquired after a loss, and a shift of the estimate
+when the world frame itself jumps (the EKF's local position steps when it
+follows a GPS glitch or resets: the platform has not moved, only the frame it
+is measured in; without the shift the controller would chase the old frame's
+position, and the gate would refuse every new measurement).
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ class PredictionConfig:
     reset_after_s: float = 0.0          # re-initialise when no measurement for this long; 0: never (paper)
     motion_model: str = "constant_velocity"   # paper; constant_acceleration: q is then the jerk's variance
     initial_acceleration_var: float = 0.25
+    frame_jump_m: float = 0.0           # a local-position step beyond this moves the estimate with it; 0: never (paper)
 
     def __post_init__(self) -> None:
         if self.motion_model not in MOTION_MODELS:
@@ -84,6 +89,11 @@ class PlatformPredictor:
 
     def reset(self) -> None:
         self.kf, self.t_last = None, None
+
+    def shift(self, d_north_m: float, d_east_m: float) -> None:
+        """The world frame moved by (d_north, d_east): the estimate moves with it."""
+        if self.kf is not None:
+            self.kf.x[:2] += (d_north_m, d_east_m)
 
     def _Q(self, dt: float) -> np.ndarray:
         c = self.config

@@ -12,6 +12,10 @@ link's own `TelemetryHistory`, and each frame is paired with it by the link's
 rule (`TelemetryHistory.at`). What the supervisor decides (requests and
 velocity setpoints) reaches the autopilot `link_latency_s` later, as over a
 serial or UDP link. The operator's signals come from a `CycleMission`.
+The scenario's sensor and air faults (sitl_mock/sim/faults.py) act through the
+world; its link and camera faults need a wire and are not applied here. The
+EKF's health reaches the supervisor as the link's EKF_STATUS_REPORT rule reads
+it (at every step: the real link has it at 2 Hz).
 
 Everything the harness reports is ground truth: the errors, the touchdowns,
 and whether a landing succeeded (see `AttemptJudge`).

@@ -1,8 +1,8 @@
 """A scenario: everything that sets up one simulated world (the YAML files are read by `sitl_mock.lab.scenarios`).
 
 The sections `world` (with `vehicle`, `ugv`, `platform`, `sensors`, `wind`),
-`autopilot` and `camera` each map onto the dataclass of the same name; `faults` (link and camera faults
-to inject, sitl_mock/sim/faults.py) onto `Faults`.
+`autopilot` and `camera` each map onto the dataclass of the same name; `faults` (link, camera, sensor and
+air faults to inject, sitl_mock/sim/faults.py) onto `Faults`.
 """
 from __future__ import annotations
 
