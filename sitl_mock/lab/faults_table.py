@@ -19,6 +19,7 @@ companion.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import datetime
 import json
@@ -129,49 +130,87 @@ def _faults_for(trial: Trial) -> Faults:
     return faults
 
 
+@dataclass
+class _Injection:
+    """A flight stopped where its fault is to be injected (flight None... never reached: injected_t None)."""
+
+    flight: LockstepFlight
+    injected_t: float | None
+    state: str                        # the companion's state at the injection
+    decision: object                  # the last decision seen
+    touchdowns_before: int = 0
+    failsafes_before: int = 0
+
+
+def fly_to_injection(state: str, seed: int) -> _Injection:
+    """The flight up to the moment a fault is injected in `state` (the same for every fault: a run of many
+    faults copies it, `run_group`)."""
+    scenario = Scenario()
+    scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=CAMERA_HZ))
+    flight = LockstepFlight(scenario, load_config(CONFIG), CYCLE, seed, MAX_SIM_S)
+    world, ap = flight.world, flight.autopilot
+    seen_decision = None
+    tracking_since: float | None = None
+    while not flight.finished:
+        flight.step()
+        d = flight.last_decision
+        if tracking_since is None and flight.state == State.TRACKING:
+            tracking_since = world.t
+        if d is not seen_decision and d is not None and _reached(state, d, world.t, tracking_since):
+            return _Injection(flight, world.t, d.state.value, d, len(world.touchdowns), len(ap.failsafes))
+        if state == "on the deck" and world.t >= DECK_INJECT_S:
+            return _Injection(flight, world.t, flight.state.value, d, len(world.touchdowns), len(ap.failsafes))
+        seen_decision = d
+    return _Injection(flight, None, flight.state.value, seen_decision)
+
+
 def run_trial(trial: Trial, single_thread: bool = False) -> TrialResult:
     if single_thread:
         import cv2
 
         cv2.setNumThreads(1)
     wall0 = time.perf_counter()
-    config = load_config(CONFIG)
-    scenario = Scenario()
-    scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=CAMERA_HZ))
-    flight = LockstepFlight(scenario, config, CYCLE, trial.seed, MAX_SIM_S)
+    return inject_and_fly(fly_to_injection(trial.state, trial.seed), trial, wall0)
+
+
+def run_group(trials_at: list[Trial], single_thread: bool = False) -> list[TrialResult]:
+    """Trials of one state and seed: the flight to the injection is flown once and copied for each fault."""
+    if single_thread:
+        import cv2
+
+        cv2.setNumThreads(1)
+    first = trials_at[0]
+    assert all((t.state, t.seed) == (first.state, first.seed) for t in trials_at)
+    injection = fly_to_injection(first.state, first.seed)
+    out = []
+    for trial in trials_at:
+        wall0 = time.perf_counter()
+        out.append(inject_and_fly(copy.deepcopy(injection), trial, wall0))
+    return out
+
+
+def inject_and_fly(injection: _Injection, trial: Trial, wall0: float) -> TrialResult:
+    flight, injected_t = injection.flight, injection.injected_t
     world, ap, sup = flight.world, flight.autopilot, flight.supervisor
-    hold = sup.profile.hold_mode(config.service.safety.hold_mode)
-    injected_t: float | None = None
-    states: list[str] = []
+    hold = sup.profile.hold_mode(flight.supervisor.safety.hold_mode)
+    if injected_t is None:
+        flight.close()
+        return TrialResult(trial, None, False, "state never reached", "", "", "-", 0.0, 0.0, world.t,
+                           time.perf_counter() - wall0)
+    faults = _faults_for(trial)
+    world.faults = SensorFaultModel(faults, trial.seed, origin_s=injected_t)
+    fault_end = injected_t + _duration_s(faults)
+    touchdowns_before, failsafes_before = injection.touchdowns_before, injection.failsafes_before
+    states: list[str] = [injection.state]
     texts: list[str] = []
     armed_since_injection = False
     max_distance = max_height = 0.0
-    touchdowns_before = 0
-    failsafes_before = 0
-    seen_decision = None
-    tracking_since: float | None = None
+    seen_decision = injection.decision
     tracking_from: float | None = None
-    fault_end = math.inf
     try:
         while not flight.finished:
             flight.step()
             d = flight.last_decision
-            if injected_t is None:
-                if tracking_since is None and flight.state == State.TRACKING:
-                    tracking_since = world.t
-                if d is not seen_decision and d is not None and _reached(trial.state, d, world.t, tracking_since):
-                    injected_t = world.t
-                    world.faults = SensorFaultModel(_faults_for(trial), trial.seed, origin_s=injected_t)
-                    touchdowns_before, failsafes_before = len(world.touchdowns), len(ap.failsafes)
-                    fault_end = injected_t + _duration_s(_faults_for(trial))
-                    states.append(d.state.value)
-                elif trial.state == "on the deck" and world.t >= DECK_INJECT_S:
-                    injected_t = world.t
-                    world.faults = SensorFaultModel(_faults_for(trial), trial.seed, origin_s=injected_t)
-                    fault_end = injected_t + _duration_s(_faults_for(trial))
-                    states.append(flight.state.value)
-                seen_decision = d
-                continue
             if d is not seen_decision and d is not None:
                 seen_decision = d
                 if d.state.value != states[-1]:
@@ -189,9 +228,6 @@ def run_trial(trial: Trial, single_thread: bool = False) -> TrialResult:
                 break
     finally:
         flight.close()
-    if injected_t is None:
-        return TrialResult(trial, None, False, "state never reached", "", "", "-", 0.0, 0.0, world.t,
-                           time.perf_counter() - wall0)
     touchdowns = world.touchdowns[touchdowns_before:]
     failsafes = ap.failsafes[failsafes_before:]
     why = []
@@ -254,8 +290,8 @@ def _outcome(world, ap, touchdowns, airborne: bool) -> str:
 
 
 # -- running and writing ----------------------------------------------------------------------------
-def _run_one(trial: Trial) -> TrialResult:
-    return run_trial(trial, single_thread=True)
+def _run_group(trials_at: list[Trial]) -> list[TrialResult]:
+    return run_group(trials_at, single_thread=True)
 
 
 def _load_done(path: Path | None) -> dict[Trial, TrialResult]:
@@ -275,18 +311,25 @@ def run_all(all_trials: list[Trial], jobs: int, cache: Path | None = None) -> li
     done = _load_done(cache)
     todo = [t for t in all_trials if t not in done]
     print(f"{len(all_trials) - len(todo)} trials already in {cache}; {len(todo)} to run", file=sys.stderr)
+    groups: dict[tuple[str, int], list[Trial]] = {}
+    for t in todo:
+        groups.setdefault((t.state, t.seed), []).append(t)
     ctx = multiprocessing.get_context("spawn")
     pool = ctx.Pool(jobs) if jobs > 1 and todo else None
     try:
-        results = pool.imap(_run_one, todo, chunksize=1) if pool else map(run_trial, todo)
-        for i, result in enumerate(results, 1):
-            t = result.trial
-            print(f"{i}/{len(todo)} {t.fault} {t.size} {t.state} seed {t.seed}: "
-                  f"{'safe' if result.safe else 'UNSAFE: ' + result.why_unsafe}", file=sys.stderr, flush=True)
-            done[t] = result
-            if cache is not None:
-                with cache.open("a") as f:
-                    f.write(json.dumps(dataclasses.asdict(result)) + "\n")
+        batches = (pool.imap_unordered(_run_group, list(groups.values()), chunksize=1) if pool
+                   else map(run_group, groups.values()))
+        i = 0
+        for batch in batches:
+            for result in batch:
+                i += 1
+                t = result.trial
+                print(f"{i}/{len(todo)} {t.fault} {t.size} {t.state} seed {t.seed}: "
+                      f"{'safe' if result.safe else 'UNSAFE: ' + result.why_unsafe}", file=sys.stderr, flush=True)
+                done[t] = result
+                if cache is not None:
+                    with cache.open("a") as f:
+                        f.write(json.dumps(dataclasses.asdict(result)) + "\n")
     finally:
         if pool is not None:
             pool.close()
@@ -304,7 +347,8 @@ def write_table(results: list[TrialResult], command: str, seeds: int, path: Path
         f"- Commit: `{commit}` (when the run started)",
         f"- Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}; machine: {machine()}; "
         f"{len(results)} trials, {sum(r.sim_s for r in results):.0f} s simulated in "
-        f"{sum(r.wall_s for r in results):.0f} s of process time (summed over the trials; load average {load})",
+        f"{sum(r.wall_s for r in results):.0f} s of process time (summed over the trials, each flight to its "
+        f"injection flown once per state and seed and copied for every fault; load average at the end {load})",
         f"- Settings: companion config `{CONFIG}` (hold mode BRAKE), simulator defaults but the camera at "
         f"{CAMERA_HZ:g} Hz (deck circling at 0.5 m/s, "
         f"0.05 rad/s; ArduCopter model: FS_EKF_THRESH 0.8, FS_EKF_ACTION 1 LAND, GUID_TIMEOUT 3 s), one cycle "
