@@ -119,3 +119,14 @@ def test_the_process_noise_is_filterpys_discrete_white_noise_model(order):
 
     for dt in (1e-3, 1 / 60, 0.1, 0.37, 2.0):
         assert np.array_equal(white_noise_Q(order, dt, 0.5), Q_discrete_white_noise(dim=order, dt=dt, var=0.5))
+
+
+def test_a_shift_of_the_world_frame_moves_the_estimate_and_later_measurements_agree():
+    p = PlatformPredictor(DEFAULT)
+    for k in range(20):
+        p.update(k * 0.05, (1.0 + 0.5 * k * 0.05, 2.0))
+    before = p.estimate(1.0)
+    p.shift(0.0, 10.0)                                  # the EKF's frame stepped 10 m east
+    after = p.estimate(1.0)
+    assert after.p_world[1] - before.p_world[1] == pytest.approx(10.0) and after.v_world == before.v_world
+    assert p.update(1.0, (1.0 + 0.5 * 1.0, 12.0))       # the next measurement, in the new frame: not gated out

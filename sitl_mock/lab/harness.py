@@ -12,6 +12,10 @@ link's own `TelemetryHistory`, and each frame is paired with it by the link's
 rule (`TelemetryHistory.at`). What the supervisor decides (requests and
 velocity setpoints) reaches the autopilot `link_latency_s` later, as over a
 serial or UDP link. The operator's signals come from a `CycleMission`.
+The scenario's sensor and air faults (sitl_mock/sim/faults.py) act through the
+world; its link and camera faults need a wire and are not applied here. The
+EKF's health reaches the supervisor as the link's EKF_STATUS_REPORT rule reads
+it (at every step: the real link has it at 2 Hz).
 
 Everything the harness reports is ground truth: the errors, the touchdowns,
 and whether a landing succeeded (see `AttemptJudge`).
@@ -34,6 +38,7 @@ from companion.core.mission import State
 from companion.core.pipeline import Command
 from companion.core.requests import AutopilotRequest
 from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
+from companion.mavlink.link import EkfStatus
 from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
 from companion.core.autopilot_profile import ARDUPILOT, PROFILES, AutopilotProfile
 from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
@@ -41,6 +46,7 @@ from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Au
 from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
+from sitl_mock.sim.sensors import ekf_status_flags
 from sitl_mock.sim.tracking_error import ErrorStats
 from sitl_mock.sim.world import World
 
@@ -132,13 +138,14 @@ class TelemetryLink:
     def health(self, t: float, frame_age_s: float = 0.0) -> Health:
         """What the service's health checks would see: the world's own link is always alive."""
         pos, rng = self.history.positions.latest, self.history.ranges.latest
-        battery = self._sensors.battery
+        battery, ekf = self._sensors.battery, self._sensors.ekf
         return Health(
             heartbeat_age_s=0.0, vehicle_known=True,
             position_age_s=t - pos.t if pos is not None else math.inf,
             range_age_s=abs(t - rng.t) if rng is not None else math.inf,
             range_min_m=rng.min_m if rng is not None else 0.0,
             frame_age_s=frame_age_s,
+            ekf_problem=EkfStatus(t, ekf_status_flags(ekf), ekf.variance).problem if ekf is not None else None,
             battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )
 
@@ -342,7 +349,7 @@ class LockstepFlight:
                  physics_dt_s: float = PHYSICS_DT_S, link_latency_s: float = LINK_LATENCY_S,
                  settle_s: float = SETTLE_S, autopilot: str = "ardupilot"):
         world_config = dataclasses.replace(scenario.world, seed=seed)
-        self.world = World(world_config)
+        self.world = World(world_config, scenario.faults)
         self.autopilot = make_autopilot(autopilot, self.world, scenario.autopilot)
         profile = PROFILES[autopilot]
         self.feed = CameraFeed(scenario.camera, world_config.platform, seed)
