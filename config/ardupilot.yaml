@@ -8,6 +8,10 @@ detection:
                                        # real imagery" fixes the split itself)
 height:
   platform_height_m: 0.0
+control:
+  v_max_mps: 8.0                       # ArduCopter's airframe (WPNAV_SPEED 10 m/s), not the AR.Drone's 2 m/s:
+                                       # a deck at 4 m/s cannot be caught at 2 (real SITL, ship at 4 m/s on a
+                                       # 100 m circle: 0 of 3 at 2 m/s, 3 of 3 at 8 m/s)
 service:
   link:
     connect: tcp:127.0.0.1:5760        # SERIAL0: the SITL waits for this client before it starts
