@@ -28,7 +28,9 @@ from tests.test_app import TAKEOFF_TO_TRACKING_S, deck_offset_m, take_off
 def take_off_over_a_lossy_link(rig: Rig) -> None:
     """As a ground station on a lossy radio does: the takeoff signal again while the vehicle is still on the
     deck (each signal is 3 sends; at 10 % loss each way all 3 are lost about once in 140 signals)."""
-    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+    # Connecting is not what these tests check, and over this link it once took longer than 10 s (1 run in 11
+    # alone, and in a full suite): the wait is 30 s; why it is slow is an open defect (closing note, 2026-12-17).
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 30.0, "connected")
     rig.wait_for(lambda: rig.service.preflight() == [], 10.0, "preflight checks pass")
     for _ in range(5):
         if rig.signal_quietly("takeoff") == "ACCEPTED" or rig.service.supervisor.pipeline.state.value != "LANDED":
