@@ -52,6 +52,8 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
                                 # attempts, seed 1, tracking MAE at (0.7, 0.07) 0.089 / 0.084 -> 0.025 / 0.020 m
   feed_forward: true            # (differs) the deck's estimated velocity fed forward, the PI on what is left: at
                                 # (0.7, 0.07) lockstep, 10 attempts, touchdown error 0.22 -> 0.08 m (docs/design-notes.md)
+  descent_full_error_m: 0.15    # (differs) the landing descends at full rate only within 0.15 m of the centre,
+  descent_hold_error_m: 0.3     # slowed to a hold at 0.3 m: on the square path every corner ran the UAV off the deck
 mission:                        # section 3.1
   loss_timeout_s: 0.5
   landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,

@@ -153,3 +153,23 @@ def test_a_lifelong_attempt_on_each_path_lands_on_the_deck(path_settings):
     attempt = result.attempts[0]
     assert attempt.success and attempt.surface == "deck"
     assert result.ground_touchdowns == 0 and result.crashes == 0 and result.relocalizations == 0
+
+
+def test_a_square_corner_during_the_descent_lands_on_the_deck_because_the_descent_waits():
+    # Issue 10's square at 1.0 m/s (side 10 m, corners turned at 0.2 rad/s), ArduCopter's limits, seed 1: the land
+    # signal comes at a corner; the deck stops, turns and speeds up again with the UAV 1.5 m above it. Descending at
+    # the law's rate ran the UAV 0.57 m off the centre, over the deck's edge: the final descent read the ground and
+    # re-localized. The gated descent (default) holds until the error is closed and lands.
+    settings = CampaignSettings("lifelong", cycles=1, path="square", vx=1.0, wz=0.2, square_side_m=10.0,
+                                speed_limits="arducopter")
+    job = only_job(settings)
+    outcomes = {}
+    for name, gate in (("gated", job.config.control),
+                       ("ungated", dataclasses.replace(job.config.control, descent_full_error_m=math.inf,
+                                                       descent_hold_error_m=math.inf))):
+        config = dataclasses.replace(job.config, control=gate)
+        result = run_flight(job.scenario, config, job.cycles, job.seed, job.max_sim_s)
+        outcomes[name] = result
+    gated, ungated = outcomes["gated"], outcomes["ungated"]
+    assert gated.attempts[0].success and gated.attempts[0].surface == "deck" and gated.relocalizations == 0
+    assert ungated.relocalizations >= 1 and not ungated.attempts[0].success

@@ -76,6 +76,22 @@ def test_deadband_ignores_small_errors():
 def test_descent_law_switches_at_0_7_m():
     assert landing_vz(PAPER, 2.0) == 0.3
     assert landing_vz(PAPER, 0.5) == 2.0
+    assert landing_vz(PAPER, 2.0, error_m=5.0) == 0.3       # the paper descends whatever the error
+
+
+def test_the_descent_waits_for_the_horizontal_error():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
+    assert landing_vz(gated, 2.0, error_m=0.1) == 0.3
+    assert landing_vz(gated, 2.0, error_m=0.225) == pytest.approx(0.15)   # half way: half the rate
+    assert landing_vz(gated, 2.0, error_m=0.3) == 0.0
+    assert landing_vz(gated, 0.5, error_m=0.6) == 0.0
+    assert landing_vz(gated, 2.0, error_m=None) == 0.3       # no measurement: the law's rate
+
+
+@pytest.mark.parametrize("full, hold", [(0.0, 0.3), (0.3, 0.15), (-1.0, math.inf)])
+def test_a_descent_gate_out_of_order_is_refused(full, hold):
+    with pytest.raises(ValueError, match="descent_full_error_m"):
+        ControlConfig(descent_full_error_m=full, descent_hold_error_m=hold)
 
 
 def test_height_hold_is_limited():

@@ -46,8 +46,17 @@ class ControlConfig:
     align_heading: bool = False
     yaw_gain_per_s: float = 1.0
     yaw_rate_max_radps: float = 0.5
+    # The descent waits for the horizontal error (not the paper's, which descends at its rate whatever the error):
+    # at full rate below descent_full_error_m, slowed linearly to a hold at descent_hold_error_m. A deck that
+    # speeds up or turns opens an error the PI closes in a second or two; descending meanwhile ran the UAV off the
+    # deck's edge (the square path's corners). inf: off.
+    descent_full_error_m: float = math.inf
+    descent_hold_error_m: float = math.inf
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.descent_full_error_m <= self.descent_hold_error_m:
+            raise ValueError(f"control.descent_full_error_m, descent_hold_error_m: need 0 < full <= hold "
+                             f"(.inf: off), got {self.descent_full_error_m!r}, {self.descent_hold_error_m!r}")
         if not self.integral_zone_m > 0.0:
             raise ValueError(f"control.integral_zone_m: must be > 0 (.inf integrates every error), "
                              f"got {self.integral_zone_m!r}")
@@ -104,6 +113,19 @@ def hold_height_vz(config: ControlConfig, height_m: float, target_m: float) -> f
     return min(max(vz, -config.vz_max_mps), config.vz_max_mps)
 
 
-def landing_vz(config: ControlConfig, range_m: float) -> float:
-    """Section 3.3.1: descend slowly while the whole deck is in view, fast for the last part."""
-    return config.descent_high_mps if range_m > config.descent_switch_m else config.descent_low_mps
+def landing_vz(config: ControlConfig, range_m: float, error_m: float | None = None) -> float:
+    """Section 3.3.1: descend slowly while the whole deck is in view, fast for the last part; slowed, down to a
+    hold, while the horizontal error error_m (if known) is above descent_full_error_m."""
+    vz = config.descent_high_mps if range_m > config.descent_switch_m else config.descent_low_mps
+    return vz * descent_share(config, error_m)
+
+
+def descent_share(config: ControlConfig, error_m: float | None) -> float:
+    """The share of the descent rate the horizontal error allows: 1 at or below descent_full_error_m, 0 at or
+    above descent_hold_error_m, linear between (1 when the error is unknown or the gate is off)."""
+    full, hold = config.descent_full_error_m, config.descent_hold_error_m
+    if error_m is None or error_m <= full:
+        return 1.0
+    if error_m >= hold:
+        return 0.0
+    return (hold - error_m) / (hold - full)

@@ -190,6 +190,7 @@ class _Memory:
     final_deadline: float | None = None    # in the final descent: contact expected by then
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
     contact_t: float | None = None         # LANDING: on the deck since, waiting for the autopilot's ON_GROUND
+    last_error_m: float | None = None      # the last measured horizontal error (the descent gate's)
     on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
 
 
@@ -226,6 +227,8 @@ class Mission:
         requests: list[AutopilotRequest | None] = []
         if x.seen:
             m.last_seen_t = x.t
+        if x.measured_error_m is not None:
+            m.last_error_m = x.measured_error_m
         on_deck_range = self._low_range(x)
         lost_for = math.inf if m.last_seen_t is None else x.t - m.last_seen_t
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
@@ -330,7 +333,9 @@ class Mission:
                 # PX4 disarms itself COM_DISARM_LAND after its ON_GROUND: ride the deck until then.
                 return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
             rng = x.range_m if x.range_m is not None else x.height_m
-            vz = landing_vz(self.control, rng) if rng is not None else self.control.descent_high_mps
+            # Above the final descent the rate waits for the horizontal error; the final descent is committed.
+            error = None if final else m.last_error_m
+            vz = landing_vz(self.control, rng if rng is not None else math.inf, error)
             # The rangefinder reads the deck, contact not yet confirmed: ride (a stop would brake against the
             # deck: on the real SITL the 0.3 s of zero velocity left a 12 degree lean request winding up).
             return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)
@@ -392,6 +397,8 @@ class Mission:
         if m.final_deadline is None:
             if x.height_m is None or x.height_m > x.final_entry_m:
                 return False
+            if m.last_error_m is not None and m.last_error_m > self.control.descent_full_error_m:
+                return False    # not committed while off the centre: the gated descent holds above it
             within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
             m.final_deadline = x.t + within
             events.append(FinalDescent(x.height_m, within))
