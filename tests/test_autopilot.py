@@ -53,11 +53,31 @@ def test_takeoff_climbs_to_altitude_above_home_at_about_1_mps():
     assert -ap.world.truth.p_world[2] == pytest.approx(4.5, abs=0.15)   # 4 m above home on the 0.5 m deck
 
 
-def test_takeoff_holds_world_position_while_the_deck_drives_away():
-    ap = make("linear", v_mps=0.5, drift_std_mps=0.0)
-    airborne(ap)
-    assert abs(ap.world.truth.p_world[0]) < 0.3
-    assert ap.world.deck_pose().north > 3.0
+def test_takeoff_from_a_moving_deck_stops_from_the_decks_velocity_instead_of_flying_back():
+    """takeoff.cpp: on the deck the NE controller is relaxed (its targets follow the deck), then
+    input_vel_accel_NE(0, 0) shapes the velocity the vehicle lifted off with down to zero: it stops ahead of the
+    lift-off point (about v^2 / 2 WPNAV_ACCEL plus the jerk ramp), it does not return to where NAV_TAKEOFF came."""
+    v = 4.0
+    ap = make("linear", v_mps=v, drift_std_mps=0.0)
+    run(ap, 12.0)                                         # the UGV up to speed, carrying the UAV
+    assert ap.command(SetMode(Mode.GUIDED)) == MavResult.ACCEPTED
+    assert ap.command(Arm()) == MavResult.ACCEPTED
+    assert ap.command(Takeoff(4.0)) == MavResult.ACCEPTED
+    lift_n, norths = None, []
+    for _ in range(int(round(8.0 / DT))):
+        ap.step(DT)
+        if lift_n is None and ap.world.contact is None:
+            lift_n = ap.world.truth.p_world[0]
+            assert ap.world.truth.v_world[0] == pytest.approx(v, abs=0.1)
+        if lift_n is not None:
+            norths.append(ap.world.truth.p_world[0])
+    assert min(norths) >= lift_n - 0.01                   # never back towards the takeoff command's position
+    accel = ap.world.config.vehicle.arducopter.WPNAV_ACCEL / 100.0
+    jerk = ap.world.config.vehicle.arducopter.PSC_JERK_XY
+    stop = norths[-1] - lift_n
+    assert v * v / (2 * accel) <= stop <= v * v / (2 * accel) + v * accel / jerk + 0.5
+    assert abs(ap.world.truth.v_world[0]) < 0.1 and ap.landed_state == LandedState.IN_AIR
+    assert ap.world.deck_pose().north - norths[-1] > 20.0   # the deck drove on
 
 
 @pytest.mark.parametrize("mode", [Mode.STABILIZE, Mode.LOITER])

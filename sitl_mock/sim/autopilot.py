@@ -449,8 +449,12 @@ class Autopilot:
             p = self.p_est()
             dz = g.p_target[2] - p[2]
             if abs(dz) < 0.05:
-                self._guided = _Guided(p_target=g.p_target, stamp=self.t)
-            v = self._hold(g.p_target)
+                # Complete: position control on from where the stop left it (ArduCopter: auto_takeoff.complete_pos).
+                self._guided = _Guided(p_target=np.array([p[0], p[1], g.p_target[2]]), stamp=self.t)
+            # Horizontally a stop, not a return: takeoff.cpp relaxes the NE controller on the deck (its targets
+            # follow the deck's motion), then input_vel_accel_NE(0, 0) shapes the velocity it lifted off with
+            # down to zero at the airframe's acceleration and jerk limits (the vehicle model shapes it).
+            v = np.zeros(3)
             v[2] = -min(c.takeoff_climb_mps, max(0.0, -dz * c.pos_gain_per_s)) if dz < 0 else 0.0
             return v, 0.0
         self._pending = None
