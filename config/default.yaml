@@ -36,6 +36,8 @@ prediction:                     # section 3.3.2
   gate_sigma: 4.0               # (differs) reject outliers beyond 4 sigma
   reset_after_s: 1.0            # (differs) re-initialise on re-acquisition after a 1 s loss
   frame_jump_m: 0.5             # (differs) the EKF frame stepped (a GPS glitch, a reset): move the estimate with it
+  ride_deck: true               # (differs) on the deck its motion is the UAV's own: the takeoff starts with the deck's
+  gate_reset_s: 0.3             # (differs) every measurement gated out for 0.3 s: the estimate ran away, start again
 control:                        # section 3.3.1, eq. 7: the paper's law and gains
   kp_q: 0.7
   kp_t: 0.002

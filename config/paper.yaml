@@ -33,6 +33,8 @@ prediction:                     # section 3.3.2
   gate_sigma: 0.0
   reset_after_s: 0.0
   frame_jump_m: 0.0
+  ride_deck: false              # the filter runs on detections only
+  gate_reset_s: 0.0
 control:                        # section 3.3.1, eq. 7
   kp_q: 0.7
   kp_t: 0.002
@@ -44,6 +46,8 @@ control:                        # section 3.3.1, eq. 7
   descent_low_mps: 2.0          # ... 2.0 m/s below
   descent_switch_m: 0.7
   deadband_m: 0.0
+  descent_full_error_m: .inf    # section 3.3.1: the descent rate does not depend on the error
+  descent_hold_error_m: .inf
 mission:                        # section 3.1
   loss_timeout_s: 0.5           # no detection for 0.5 s -> re-localize
   landing_error_max_m: 0.25     # error above 0.25 m ...

@@ -168,8 +168,26 @@ def test_a_square_corner_during_the_descent_lands_on_the_deck_because_the_descen
                        ("ungated", dataclasses.replace(job.config.control, descent_full_error_m=math.inf,
                                                        descent_hold_error_m=math.inf))):
         config = dataclasses.replace(job.config, control=gate)
-        result = run_flight(job.scenario, config, job.cycles, job.seed, job.max_sim_s)
-        outcomes[name] = result
+        outcomes[name] = run_flight(job.scenario, config, job.cycles, job.seed, 45.0)
     gated, ungated = outcomes["gated"], outcomes["ungated"]
     assert gated.attempts[0].success and gated.attempts[0].surface == "deck" and gated.relocalizations == 0
     assert ungated.relocalizations >= 1 and not ungated.attempts[0].success
+
+
+def test_at_4_mps_the_takeoff_keeps_the_deck_and_the_attempt_lands():
+    # Issue 10's 4.0 m/s line (ArduCopter's limits), seed 1. The UAV lifts off with the deck's speed and
+    # ArduCopter stops it; the deck drives on. Without the deck's motion kept on the deck (prediction.ride_deck)
+    # and a way out of a gate lock-out (prediction.gate_reset_s), the climb's first sightings restarted the
+    # estimate from rest, the deck left the view and the attempt never came (0 of 3 at the last measurement).
+    settings = CampaignSettings("lifelong", cycles=1, path="linear", vx=4.0, speed_limits="arducopter")
+    job = only_job(settings)
+    results = {}
+    for name, prediction in (("default", job.config.prediction),
+                             ("without", dataclasses.replace(job.config.prediction, ride_deck=False,
+                                                             gate_reset_s=0.0))):
+        config = dataclasses.replace(job.config, prediction=prediction)
+        results[name] = run_flight(job.scenario, config, job.cycles, job.seed, 40.0)
+    landed = results["default"]
+    assert [a.outcome for a in landed.attempts] == ["touchdown"] and landed.attempts[0].success
+    assert landed.attempts[0].surface == "deck" and landed.relocalizations == 0
+    assert results["without"].relocalizations >= 1 and results["without"].successful_landings == 0

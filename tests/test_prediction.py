@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -55,6 +57,41 @@ def test_gating_rejects_an_outlier():
     assert not pred.update(t + 0.03, (100.0, 100.0))
     assert pred.rejected == 1
     assert pred.estimate(t + 0.03).p_world[0] == pytest.approx(0.5 * (t + 0.03), abs=0.1)
+
+
+def test_an_estimate_locked_out_by_its_own_gate_starts_again_from_the_measurements():
+    # The 4 m/s line (lockstep, seed 1): re-acquired from a clipped deck during the takeoff, the filter started
+    # from an outlier and ran backwards at 1.3 m/s while the deck drove on at 4; its gate then refused every
+    # measurement of the deck for 2 s, and the UAV chased the estimate away from it.
+    outcomes = {}
+    for reset_s in (0.0, 0.3):
+        pred = PlatformPredictor(dataclasses.replace(DEFAULT, gate_reset_s=reset_s))
+        for t, n in ((0.0, 0.0), (0.05, -0.38), (0.10, 0.22)):     # the trace's first three, the second off
+            pred.update(t, (n, 0.0))
+        t, accepted_after = 0.10, None
+        while t < 2.0:
+            t += 1 / 60
+            if pred.update(t, (0.4 + 4.0 * t, 0.0)) and accepted_after is None:
+                accepted_after = t
+        outcomes[reset_s] = (pred.estimate(t), accepted_after, pred.gate_resets)
+    locked, _, _ = outcomes[0.0]
+    assert abs(locked.p_world[0] - 8.4) > 5.0           # without: still locked out after 2 s
+    est, accepted_after, resets = outcomes[0.3]
+    assert resets >= 1 and accepted_after < 0.5
+    assert est.p_world[0] == pytest.approx(8.4, abs=0.1) and est.v_world[0] == pytest.approx(4.0, abs=0.2)
+
+
+def test_a_single_outlier_does_not_reset_the_estimate():
+    pred = PlatformPredictor(dataclasses.replace(DEFAULT, gate_reset_s=0.3))
+    t = feed_line(pred, noise=0.02)
+    assert not pred.update(t + 0.03, (100.0, 100.0))
+    t = feed_line(pred, noise=0.02, seconds=1.0, t0=t + 0.03)
+    assert pred.gate_resets == 0 and pred.estimate(t).p_world[0] == pytest.approx(0.5 * t, abs=0.1)
+
+
+def test_a_negative_gate_reset_time_is_refused():
+    with pytest.raises(ValueError, match="gate_reset_s"):
+        PredictionConfig(gate_reset_s=-1.0)
 
 
 def test_reset_after_a_long_gap_starts_from_the_new_measurement():

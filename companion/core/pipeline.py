@@ -106,6 +106,7 @@ class Pipeline:
             if config.mission.final_descent else 0.0
         self._search_box: tuple[float, float, float, float] | None = None     # where to look for the deck first
         self._last_local: tuple[float, tuple[float, float, float]] | None = None   # (t, p_local) of the last step
+        self._deck_offset: tuple[float, float] | None = None    # on the deck: the deck centre minus the UAV
 
     @property
     def state(self) -> State:
@@ -120,6 +121,8 @@ class Pipeline:
         jump = self._frame_jump(obs.t, tel)
         if jump is not None:
             self.predictor.shift(*jump)
+
+        self._ride_estimate(obs.t, tel)
 
         detection = obs.detection
         if detection is None and obs.frame is not None:
@@ -194,6 +197,24 @@ class Pipeline:
         yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
         return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
                        measurement, estimate, error, height)
+
+    def _ride_estimate(self, t: float, tel: Telemetry) -> None:
+        """On the deck (landed, or taking off with the rangefinder still on it) the camera sees only red, but
+        the UAV moves with the deck: its own position, at the offset it touched down with, is the deck's. So the
+        estimate keeps the deck's velocity for the takeoff, instead of going stale on the deck and starting again
+        from rest at the first sighting in the climb (4 m/s line: the deck left the view and was lost)."""
+        c = self.config
+        on_deck = self.state == State.LANDED or (
+            self.state == State.TAKING_OFF and tel.range_m is not None and tel.range_age_s <= c.height.rangefinder_max_age_s
+            and tel.range_m <= max(c.mission.touchdown_range_m, tel.range_min_m) + 1e-6)
+        if not (on_deck and c.prediction.enabled and c.prediction.ride_deck and tel.p_local is not None):
+            self._deck_offset = None
+            return
+        if self._deck_offset is None:
+            estimate = self.predictor.estimate(t)
+            self._deck_offset = (0.0, 0.0) if estimate is None else (estimate.p_world[0] - tel.p_local[0],
+                                                                     estimate.p_world[1] - tel.p_local[1])
+        self.predictor.update(t, (tel.p_local[0] + self._deck_offset[0], tel.p_local[1] + self._deck_offset[1]))
 
     def _frame_jump(self, t: float, tel: Telemetry) -> tuple[float, float] | None:
         """How far the local position stepped since the last step beyond what its velocity explains, if more

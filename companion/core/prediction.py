@@ -41,6 +41,11 @@ class PredictionConfig:
     motion_model: str = "constant_velocity"   # paper; constant_acceleration: q is then the jerk's variance
     initial_acceleration_var: float = 0.25
     frame_jump_m: float = 0.0           # a local-position step beyond this moves the estimate with it; 0: never (paper)
+    ride_deck: bool = False             # on the deck, the UAV's own position (at its touchdown offset) is the
+                                        # deck's: the estimate keeps the deck's motion for the takeoff (not the paper)
+    gate_reset_s: float = 0.0           # every measurement gated out for this long: the estimate has lost the deck
+                                        # (it no longer gates the deck out but keeps itself out): re-initialise
+                                        # at the measurement; 0: never
 
     def __post_init__(self) -> None:
         if self.motion_model not in MOTION_MODELS:
@@ -49,6 +54,8 @@ class PredictionConfig:
             raise ValueError("motion_model constant_acceleration needs q_model white_noise (q: the jerk's variance)")
         if self.q_model not in Q_MODELS:
             raise ValueError(f"q_model: {self.q_model!r} is not one of {', '.join(Q_MODELS)}")
+        if not self.gate_reset_s >= 0:
+            raise ValueError(f"gate_reset_s: must be >= 0 (0: never), got {self.gate_reset_s!r}")
         if self.time_step_s <= 0 or self.path_time_s < 0:
             raise ValueError("time_step_s must be > 0 and path_time_s >= 0")
         if not 0 <= self.target_index <= round(self.path_time_s / self.time_step_s):
@@ -110,12 +117,14 @@ class PlatformPredictor:
         self.kf: KalmanFilter | None = None
         self.t_last: float | None = None
         self.rejected = 0
+        self.gate_resets = 0                 # re-initialisations after gate_reset_s of rejections
+        self._rejected_since: float | None = None
         self._order = 3 if config.motion_model == "constant_acceleration" else 2
         steps = int(round(config.path_time_s / config.time_step_s))
         self._path_F = tuple(_F(k * config.time_step_s, self._order) for k in range(steps + 1))
 
     def reset(self) -> None:
-        self.kf, self.t_last = None, None
+        self.kf, self.t_last, self._rejected_since = None, None, None
 
     def shift(self, d_north_m: float, d_east_m: float) -> None:
         """The world frame moved by (d_north, d_east): the estimate moves with it."""
@@ -156,7 +165,15 @@ class PlatformPredictor:
             S = kf.H @ kf.P @ kf.H.T + kf.R
             if float(y @ np.linalg.solve(S, y)) > c.gate_sigma ** 2:
                 self.rejected += 1
-                return False
+                self._rejected_since = t if self._rejected_since is None else self._rejected_since
+                if not (c.gate_reset_s > 0 and t - self._rejected_since >= c.gate_reset_s):
+                    return False
+                # Locked out: the estimate ran away (a bad first velocity after a re-acquisition, a deck that
+                # sped up unseen) and its own gate keeps the deck's measurements out.
+                self.gate_resets += 1
+                self.reset()
+                return self.update(t, p_world_xy)
+        self._rejected_since = None
         kf.update(z)
         return True
 
