@@ -41,22 +41,35 @@ def vel(n: float, e: float = 0.0, d: float = 0.0, frame: Frame = Frame.LOCAL_NED
     return PositionTarget(frame, VEL_ONLY, velocity=(n, e, d))
 
 
-def test_takeoff_climbs_to_altitude_above_home_at_about_1_mps():
+def test_takeoff_climbs_to_altitude_above_home_as_the_real_sitl_did():
+    # The real SITL's NAV_TAKEOFF to 4 m (ship at 4 m/s): 0.53 m up 2.31 s after the command, 2.49 m after 3.66 s.
     ap = make()
     ap.command(SetMode(Mode.GUIDED)); ap.command(Arm()); ap.command(Takeoff(4.0))
-    run(ap, 3.0)
+    run(ap, 2.31)
     assert ap.landed_state == LandedState.TAKEOFF
-    climbed = -ap.world.truth.p_world[2] - 0.5
-    assert 1.5 < climbed < 2.5                            # ~1 m/s after a short spool-up
+    assert -ap.world.truth.p_world[2] - 0.5 == pytest.approx(0.53, abs=0.1)
+    run(ap, 3.66 - 2.31)
+    assert -ap.world.truth.p_world[2] - 0.5 == pytest.approx(2.49, abs=0.15)
     run(ap, 5.0)
     assert ap.landed_state == LandedState.IN_AIR
     assert -ap.world.truth.p_world[2] == pytest.approx(4.5, abs=0.15)   # 4 m above home on the 0.5 m deck
 
 
+def test_a_takeoff_on_the_deck_is_on_ground_until_lift_off_and_a_repeated_command_does_not_restart_it():
+    ap = make()
+    ap.command(SetMode(Mode.GUIDED)); ap.command(Arm()); ap.command(Takeoff(4.0))
+    run(ap, 1.0)
+    assert ap.landed_state == LandedState.ON_GROUND           # GCS_MAVLINK_Copter::landed_state: land_complete
+    assert ap.command(Takeoff(4.0)) == MavResult.ACCEPTED     # the companion's retry while spooling up
+    run(ap, 0.8)
+    assert ap.landed_state == LandedState.TAKEOFF and ap.world.contact is None    # lifted off at 1.6 s all the same
+
+
 def test_takeoff_from_a_moving_deck_stops_from_the_decks_velocity_instead_of_flying_back():
     """takeoff.cpp: on the deck the NE controller is relaxed (its targets follow the deck), then
     input_vel_accel_NE(0, 0) shapes the velocity the vehicle lifted off with down to zero: it stops ahead of the
-    lift-off point (about v^2 / 2 WPNAV_ACCEL plus the jerk ramp), it does not return to where NAV_TAKEOFF came."""
+    lift-off point, it does not return to where NAV_TAKEOFF came. The real SITL (ship at 4 m/s) stopped 1.2-2.3 m
+    past the lift-off, at the lean angle's acceleration."""
     v = 4.0
     ap = make("linear", v_mps=v, drift_std_mps=0.0)
     run(ap, 12.0)                                         # the UGV up to speed, carrying the UAV
@@ -72,10 +85,8 @@ def test_takeoff_from_a_moving_deck_stops_from_the_decks_velocity_instead_of_fly
         if lift_n is not None:
             norths.append(ap.world.truth.p_world[0])
     assert min(norths) >= lift_n - 0.01                   # never back towards the takeoff command's position
-    accel = ap.world.config.vehicle.arducopter.WPNAV_ACCEL / 100.0
-    jerk = ap.world.config.vehicle.arducopter.PSC_JERK_XY
     stop = norths[-1] - lift_n
-    assert v * v / (2 * accel) <= stop <= v * v / (2 * accel) + v * accel / jerk + 0.5
+    assert 1.2 <= stop <= 2.3
     assert abs(ap.world.truth.v_world[0]) < 0.1 and ap.landed_state == LandedState.IN_AIR
     assert ap.world.deck_pose().north - norths[-1] > 20.0   # the deck drove on
 

@@ -174,20 +174,14 @@ def test_a_square_corner_during_the_descent_lands_on_the_deck_because_the_descen
     assert ungated.relocalizations >= 1 and not ungated.attempts[0].success
 
 
-def test_at_4_mps_the_takeoff_keeps_the_deck_and_the_attempt_lands():
-    # Issue 10's 4.0 m/s line (ArduCopter's limits), seed 1. The UAV lifts off with the deck's speed and
-    # ArduCopter stops it; the deck drives on. Without the deck's motion kept on the deck (prediction.ride_deck)
-    # and a way out of a gate lock-out (prediction.gate_reset_s), the climb's first sightings restarted the
-    # estimate from rest, the deck left the view and the attempt never came (0 of 3 at the last measurement).
-    settings = CampaignSettings("lifelong", cycles=1, path="linear", vx=4.0, speed_limits="arducopter")
-    job = only_job(settings)
-    results = {}
-    for name, prediction in (("default", job.config.prediction),
-                             ("without", dataclasses.replace(job.config.prediction, ride_deck=False,
-                                                             gate_reset_s=0.0))):
-        config = dataclasses.replace(job.config, prediction=prediction)
-        results[name] = run_flight(job.scenario, config, job.cycles, job.seed, 40.0)
-    landed = results["default"]
-    assert [a.outcome for a in landed.attempts] == ["touchdown"] and landed.attempts[0].success
-    assert landed.attempts[0].surface == "deck" and landed.relocalizations == 0
-    assert results["without"].relocalizations >= 1 and results["without"].successful_landings == 0
+def test_at_4_mps_both_takeoffs_keep_the_deck_and_both_attempts_land():
+    # Issue 10's 4.0 m/s line (ArduCopter's limits), seed 1: the first takeoff while the UGV speeds up from rest
+    # (0.5 m/s^2), the second from the deck at 4 m/s. Each time ArduCopter stops the UAV after the lift-off and
+    # the deck drives on; the deck's estimate, kept on the deck (prediction.ride_deck), brings it back in view.
+    # (Without ride_deck or gate_reset_s, seeds 1-3 re-localized in 3 of 6 such flights; tests/test_prediction.py
+    # holds the mechanisms.)
+    job = only_job(CampaignSettings("lifelong", cycles=2, path="linear", vx=4.0, speed_limits="arducopter"))
+    result = run_flight(job.scenario, job.config, job.cycles, job.seed, 70.0)
+    assert [a.outcome for a in result.attempts] == ["touchdown", "touchdown"]
+    assert all(a.success and a.surface == "deck" for a in result.attempts)
+    assert result.relocalizations == 0

@@ -45,12 +45,14 @@ def test_takeoff_asks_for_guided_then_arming_then_nav_takeoff():
     assert [r.kind for r in m.step(inputs(1.3, **ground)).requests] == ["takeoff"]
 
 
-def test_airborne_takeoff_climbs_at_1_mps_following_the_platform_once_seen():
+def test_airborne_takeoff_climbs_at_1_mps_following_the_platform_once_seen_or_estimated():
     m = Mission(MissionConfig(), CONTROL, State.TAKING_OFF)
-    out = m.step(inputs(1.0, seen=False, height_m=1.0, alt_above_home_m=1.0))
+    out = m.step(inputs(1.0, seen=False, height_m=1.0, alt_above_home_m=1.0, v_platform_world=None))
     assert out.vz_mps == -1.0 and not out.horizontal
     out = m.step(inputs(1.1, seen=True, height_m=1.1, alt_above_home_m=1.1))
     assert out.vz_mps == -1.0 and out.horizontal
+    estimated = Mission(MissionConfig(), CONTROL, State.TAKING_OFF)      # from the ride on the deck, unseen yet
+    assert estimated.step(inputs(1.0, seen=False, height_m=1.0, alt_above_home_m=1.0)).horizontal
 
 
 def test_nominal_height_reached_switches_to_tracking():

@@ -268,7 +268,9 @@ class Mission:
                     m.ready_to_land = True
                     self._go(State.TRACKING, events, "nominal height reached")
             else:
-                return self._out(-self.control.climb_mps, m.last_seen_t is not None, requests, events)
+                # Following the deck once seen, or once estimated (prediction.ride_deck: from the ride on it).
+                follow = m.last_seen_t is not None or x.v_platform_world is not None
+                return self._out(-self.control.climb_mps, follow, requests, events)
 
         on_deck = on_deck_range or x.landed_state == LANDED_ON_GROUND    # the camera cannot see the deck it sits on
         final = self.state == State.LANDING and self._final_descent(x, events)

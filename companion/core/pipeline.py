@@ -199,14 +199,12 @@ class Pipeline:
                        measurement, estimate, error, height)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
-        """On the deck (landed, or taking off with the rangefinder still on it) the camera sees only red, but
+        """On the deck (landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the camera sees only red, but
         the UAV moves with the deck: its own position, at the offset it touched down with, is the deck's. So the
         estimate keeps the deck's velocity for the takeoff, instead of going stale on the deck and starting again
         from rest at the first sighting in the climb (4 m/s line: the deck left the view and was lost)."""
         c = self.config
-        on_deck = self.state == State.LANDED or (
-            self.state == State.TAKING_OFF and tel.range_m is not None and tel.range_age_s <= c.height.rangefinder_max_age_s
-            and tel.range_m <= max(c.mission.touchdown_range_m, tel.range_min_m) + 1e-6)
+        on_deck = self.state == State.LANDED or (self.state == State.TAKING_OFF and tel.landed_state == LANDED_ON_GROUND)
         if not (on_deck and c.prediction.enabled and c.prediction.ride_deck and tel.p_local is not None):
             self._deck_offset = None
             return

@@ -130,8 +130,10 @@ class PositionTarget:
 class AutopilotConfig:
     """ArduCopter parameters the model honours (defaults: ArduCopter's, and the issue's observations)."""
 
-    takeoff_climb_mps: float = 1.0       # observed climb rate of a guided takeoff
-    spool_up_s: float = 0.8
+    takeoff_climb_mps: float = 1.5       # a guided takeoff's climb to 4 m on the real SITL: 1.3 m/s from 0.5 to
+                                         # 3.5 m, 1.6 m/s at most
+    spool_up_s: float = 1.6              # NAV_TAKEOFF to lift-off on the real SITL (spool-up, then the throttle's
+                                         # TKOFF_SLEW_TIME ramp): 0.08 m up after 1.76 s, 0.24 m after 2.06 s
     guided_timeout_s: float = 3.0        # GUID_TIMEOUT
     land_speed_mps: float = 0.5          # LAND_SPEED
     land_speed_high_mps: float = 1.5     # WPNAV_SPEED_DN, above LAND_ALT_LOW
@@ -206,10 +208,11 @@ class Autopilot:
 
     @property
     def landed_state(self) -> LandedState:
-        if self.armed and self.mode == Mode.GUIDED and self._guided.kind == "takeoff":
-            return LandedState.TAKEOFF
+        # GCS_MAVLINK_Copter::landed_state: land_complete first, so a takeoff still on the deck is ON_GROUND.
         if self.land_complete:
             return LandedState.ON_GROUND
+        if self.armed and self.mode == Mode.GUIDED and self._guided.kind == "takeoff":
+            return LandedState.TAKEOFF
         if self.mode == Mode.LAND or (self.mode == Mode.RTL and self._rtl_phase == "land"):
             return LandedState.LANDING
         return LandedState.IN_AIR
@@ -290,7 +293,9 @@ class Autopilot:
         p = self.p_est()
         target = p.copy()
         target[2] = self.home_local[2] - altitude_m
-        self._guided = _Guided(kind="takeoff", p_target=target, stamp=self.t, takeoff_start=self.t)
+        # Again while still spooling up: auto_takeoff.start() sets the altitude, the motors' run-up goes on.
+        start = self._guided.takeoff_start if self._guided.kind == "takeoff" else self.t
+        self._guided = _Guided(kind="takeoff", p_target=target, stamp=self.t, takeoff_start=start)
         return MavResult.ACCEPTED
 
     def set_position_target(self, target: PositionTarget) -> None:
@@ -423,7 +428,8 @@ class Autopilot:
         if self.land_complete and not (self.mode == Mode.GUIDED and self._guided.kind == "takeoff"):
             # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
             return VehicleCommand(motors_on=True, ground_idle=True)
-        return VehicleCommand(tuple(v), yaw_rate, motors_on=True)
+        taking_off = self.mode == Mode.GUIDED and self._guided.kind == "takeoff"
+        return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off)
 
     def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:
         c = self.config
@@ -452,8 +458,9 @@ class Autopilot:
                 # Complete: position control on from where the stop left it (ArduCopter: auto_takeoff.complete_pos).
                 self._guided = _Guided(p_target=np.array([p[0], p[1], g.p_target[2]]), stamp=self.t)
             # Horizontally a stop, not a return: takeoff.cpp relaxes the NE controller on the deck (its targets
-            # follow the deck's motion), then input_vel_accel_NE(0, 0) shapes the velocity it lifted off with
-            # down to zero at the airframe's acceleration and jerk limits (the vehicle model shapes it).
+            # follow the deck's motion), then input_vel_accel_NE(0, 0) brings the velocity it lifted off with to
+            # zero. On the real SITL that stop came at the lean angle's acceleration (VehicleCommand.takeoff),
+            # 1.2-2.3 m past the lift-off at 4 m/s.
             v = np.zeros(3)
             v[2] = -min(c.takeoff_climb_mps, max(0.0, -dz * c.pos_gain_per_s)) if dz < 0 else 0.0
             return v, 0.0

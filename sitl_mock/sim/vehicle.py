@@ -36,6 +36,11 @@ from sitl_mock.sim.frames import world_to_level_xy, wrap_pi
 
 GRAVITY_MPS2 = 9.80665
 MODELS = ("arducopter", "first_order")
+# A GUIDED takeoff from the real SITL's ship at 4 m/s (SIM_SHIP_PSIZE 200): after the lift-off the speed fell from
+# 3.6 to 0.8 m/s in 0.54 s (5.1 m/s^2, no ramp of WPNAV_ACCEL and PSC_JERK_XY's size) and the climb reached 0.5 m in
+# about 0.55 s (the throttle already above hover when land_complete clears). So a takeoff is shaped at the lean
+# angle's acceleration and PILOT_ACCEL_Z, with a jerk this large (about 0.05 s to reach either).
+TAKEOFF_JERK_MPS3 = 100.0
 FIRST_ORDER_VMAX_XY_MPS = 2.0      # tum_simulator's horizontal limit (the AR.Drone the paper flew)
 
 
@@ -63,6 +68,7 @@ class ArduCopterConfig:
     WPNAV_SPEED: float = 1000.0      # cm/s: horizontal speed limit
     PSC_JERK_Z: float = 5.0          # m/s^3: vertical jerk limit of the input shaping
     WPNAV_ACCEL_Z: float = 100.0     # cm/s^2: vertical acceleration limit of the input shaping
+    PILOT_ACCEL_Z: float = 250.0     # cm/s^2: a takeoff's vertical acceleration (ArduCopter's default)
     # The airframe, fitted by `python -m sitl_mock.lab.fit_vehicle` (on the recording's steps).
     attitude_lag_s: float = 0.0125   # s: the body's tilt behind the attitude target (rate loop, motors)
     drag_per_s: float = 0.26875      # 1/s: linear drag, relative to the air
@@ -70,7 +76,7 @@ class ArduCopterConfig:
 
     def __post_init__(self) -> None:
         positive = ("ANGLE_MAX", "ATC_INPUT_TC", "PSC_JERK_XY", "PSC_VELXY_FLTE", "PSC_VELXY_FLTD",
-                    "WPNAV_ACCEL", "WPNAV_SPEED", "PSC_JERK_Z", "WPNAV_ACCEL_Z")
+                    "WPNAV_ACCEL", "WPNAV_SPEED", "PSC_JERK_Z", "WPNAV_ACCEL_Z", "PILOT_ACCEL_Z")
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -133,6 +139,8 @@ class VehicleCommand:
     yaw_rate_sp: float = 0.0
     motors_on: bool = False        # spinning enough to fly (not idle, not disarmed)
     ground_idle: bool = False      # landed: the autopilot holds its controller reset (make_safe_ground_handling)
+    takeoff: bool = False          # a GUIDED takeoff's shaping (takeoff.cpp), as measured on the real SITL: the
+                                   # horizontal stop at the lean angle's acceleration, the climb at PILOT_ACCEL_Z
 
 
 @dataclass
@@ -228,11 +236,21 @@ class _ArduCopterControl:
         self.att_target = [0.0, 0.0]     # attitude target and the body's tilt, as horizontal thrust (m/s^2)
         self.thrust = [0.0, 0.0]
         self.vz_des, self.az_des = v[2], 0.0
+        self.taking_off = False
 
-    def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray) -> tuple[np.ndarray, tuple]:
+    def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
+             takeoff: bool = False) -> tuple[np.ndarray, tuple]:
         """The world acceleration and the horizontal thrust that tilts the body."""
         c = self.c
-        jerk, a_max = c.PSC_JERK_XY, self.accel_max
+        if self.taking_off and not takeoff:
+            # The takeoff handed over (a setpoint, its end): ArduCopter starts the new submode's shaping from the
+            # present motion with no desired acceleration (init_NE_controller), not from the takeoff's hard stop.
+            self.pos_des = [float(s.p_world[0]), float(s.p_world[1])]
+            self.vel_des = [float(s.v_world[0]), float(s.v_world[1])]
+            self.acc_des = [0.0, 0.0]
+            self.vz_des, self.az_des = float(s.v_world[2]), 0.0
+        self.taking_off = takeoff
+        jerk, a_max = (TAKEOFF_JERK_MPS3, self.lean_accel_max) if takeoff else (c.PSC_JERK_XY, self.accel_max)
         # Input shaping (input_vel_accel_NE_m): move the desired state on, then shape towards the command.
         pd, vd, ad = self.pos_des, self.vel_des, self.acc_des
         for i in (0, 1):
@@ -284,7 +302,7 @@ class _ArduCopterControl:
         self.thrust[1] += (self.att_target[1] - self.thrust[1]) * k
 
         # Vertical: the climb rate shaped (shape_vel_accel), then lagged.
-        jz, az_max = c.PSC_JERK_Z, c.WPNAV_ACCEL_Z / 100.0
+        jz, az_max = (TAKEOFF_JERK_MPS3, c.PILOT_ACCEL_Z / 100.0) if takeoff else (c.PSC_JERK_Z, c.WPNAV_ACCEL_Z / 100.0)
         self.vz_des += self.az_des * dt
         az_t = max(-az_max, min(az_max, sqrt_controller(v_sp[2] - self.vz_des, jz / az_max, jz, dt)))
         self.az_des += max(-jz * dt, min(jz * dt, az_t - self.az_des))
@@ -304,7 +322,8 @@ class _FirstOrderControl:
     def reset(self, s: VehicleState | None) -> None:
         pass                                   # no memory beyond the vehicle's own state
 
-    def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray) -> tuple[np.ndarray, tuple]:
+    def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
+             takeoff: bool = False) -> tuple[np.ndarray, tuple]:
         c = self.c
         a = np.zeros(3)
         a[:2] = (c.gain * v_sp[:2] - s.v_world[:2]) / c.tau_s
@@ -353,7 +372,7 @@ class Multicopter:
             self._control.reset(self.state)
             self.lean_target_rad = 0.0
             return np.array([0.0, 0.0, GRAVITY_MPS2]), (0.0, 0.0)   # unpowered: falls
-        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world)
+        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world, cmd.takeoff)
         self.lean_target_rad = math.atan2(math.hypot(thrust_xy[0], thrust_xy[1]), GRAVITY_MPS2)
         return a, thrust_xy
 
