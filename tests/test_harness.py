@@ -124,7 +124,7 @@ def test_lands_on_a_platform_moving_in_a_circle(circular_flight):
 
 
 def test_the_tracking_error_leaves_out_the_takeoff_climb(circular_flight):
-    """NAV_TAKEOFF holds a world position while the deck drives on, so the climb's error is the larger."""
+    """NAV_TAKEOFF stops the UAV while the deck drives on, so the climb's error is the larger."""
     r = circular_flight
     assert r.tracking_errors.n > 0 and r.takeoff_errors.n > 0
     assert r.tracking_errors.n + r.takeoff_errors.n == r.errors.n

@@ -95,7 +95,7 @@ def test_large_error_close_to_the_deck_relocalizes():
     assert m.step(inputs(0.3, range_m=0.6, height_m=0.6, measured_error_m=0.3)).state == State.RELOCALIZING
 
 
-def test_the_gated_descent_holds_while_off_the_centre_and_commits_to_the_final_descent_only_near_it():
+def test_the_gated_descent_holds_while_off_the_centre_and_enters_the_final_descent_only_near_it():
     gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
     m = Mission(MissionConfig(final_descent=True), gated, State.LANDING)
     m.m.last_seen_t = 0.0
@@ -106,7 +106,7 @@ def test_the_gated_descent_holds_while_off_the_centre_and_commits_to_the_final_d
     assert out.vz_mps == 0.0 and m.m.final_deadline is None
     out = m.step(inputs(0.3, measured_error_m=0.1, **low))
     assert out.vz_mps == 0.3 and m.m.final_deadline is not None
-    assert m.step(inputs(0.35, measured_error_m=0.3, **low)).vz_mps == 0.3    # committed: no longer gated
+    assert m.step(inputs(0.35, measured_error_m=0.3, **low)).vz_mps == 0.0    # in the final descent too
 
 
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():

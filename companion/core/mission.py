@@ -335,9 +335,9 @@ class Mission:
                 # PX4 disarms itself COM_DISARM_LAND after its ON_GROUND: ride the deck until then.
                 return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
             rng = x.range_m if x.range_m is not None else x.height_m
-            # Above the final descent the rate waits for the horizontal error; the final descent is committed.
-            error = None if final else m.last_error_m
-            vz = landing_vz(self.control, rng if rng is not None else math.inf, error)
+            # The rate waits for the horizontal error, in the final descent too (its deadline then climbs off:
+            # a deck speeding up under the final 2 m/s ran the UAV over its edge onto the ground).
+            vz = landing_vz(self.control, rng if rng is not None else math.inf, m.last_error_m)
             # The rangefinder reads the deck, contact not yet confirmed: ride (a stop would brake against the
             # deck: on the real SITL the 0.3 s of zero velocity left a 12 degree lean request winding up).
             return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)

@@ -234,7 +234,7 @@ def render(commands: list[str], commits: list[str], rows: list[tuple[Row, dict]]
         "not end as a landing on the deck (on the ground in brackets); *no land signal*: attempts of a flight "
         "that never came, because the flight never got back to TRACKING (failed). The MAE is the ground truth's "
         "horizontal error (UAV heading frame) from the first TRACKING to the touchdown, airborne frames, "
-        "pooled over the row's flights; the takeoff climb (NAV_TAKEOFF holds a world position while the deck "
+        "pooled over the row's flights; the takeoff climb (NAV_TAKEOFF stops the UAV while the deck "
         "drives on) is apart. *ArduCopter speed limits*: the vehicle's WPNAV_SPEED "
         f"({vehicle.WPNAV_SPEED / 100:g} m/s) and ANGLE_MAX ({vehicle.ANGLE_MAX / 100:g} deg) instead of the "
         "paper's AR.Drone 2 m/s, and the companion's command limit (`control.v_max_mps`, the airframe's) set "
