@@ -93,7 +93,8 @@ class MissionConfig:
     touchdown_velocity_tol_mps: float = 0.3
     touchdown_vz_max_mps: float = 0.2      # contact: vertical speed (EKF) near zero
     touchdown_press_mps: float = 0.6       # after contact, until ON_GROUND: down, so the land detector triggers
-    touchdown_confirm_s: float = 5.0       # contact without ON_GROUND this long: climb off and land again
+    touchdown_confirm_s: float = 8.0       # contact without ON_GROUND this long: climb off and land again (the
+                                           # real SITL, ship at 1 m/s: ON_GROUND 2.1-4.9 s after contact)
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
     final_descent: bool = False            # the final-descent rule below the whole-deck-in-view height
     final_contact_margin_s: float = 1.5    # contact expected within the descent law's time plus this
