@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
-from companion.core.control import ControlConfig, hold_height_vz, landing_vz
+from companion.core.control import ControlConfig, descent_share, hold_height_vz, landing_vz
 from companion.core.requests import AutopilotRequest, Disarm
 
 # MAV_LANDED_STATE values, as the autopilot reports them.
@@ -400,7 +400,7 @@ class Mission:
         if m.final_deadline is None:
             if x.height_m is None or x.height_m > x.final_entry_m:
                 return False
-            if m.last_error_m is not None and m.last_error_m > self.control.descent_full_error_m:
+            if descent_share(self.control, m.last_error_m) < 1.0:
                 return False    # not committed while off the centre: the gated descent holds above it
             within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
             m.final_deadline = x.t + within

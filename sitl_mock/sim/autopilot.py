@@ -425,10 +425,10 @@ class Autopilot:
             v, yaw_rate = self._rtl_control(), 0.0
         else:
             v, yaw_rate = self._stabilize_control(), 0.0
-        if self.land_complete and not (self.mode == Mode.GUIDED and self._guided.kind == "takeoff"):
+        taking_off = self.mode == Mode.GUIDED and self._guided.kind == "takeoff"
+        if self.land_complete and not taking_off:
             # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
             return VehicleCommand(motors_on=True, ground_idle=True)
-        taking_off = self.mode == Mode.GUIDED and self._guided.kind == "takeoff"
         return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off)
 
     def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:

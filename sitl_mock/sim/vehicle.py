@@ -223,11 +223,7 @@ class _ArduCopterControl:
 
     def reset(self, s: VehicleState | None) -> None:
         """Start from the vehicle's present motion, as init_NE_controller does (at lift-off)."""
-        p = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.p_world)
-        v = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.v_world)
-        self.pos_des = [p[0], p[1]]
-        self.vel_des = [v[0], v[1]]
-        self.acc_des = [0.0, 0.0]
+        self._shape_from(s)
         self.err = [0.0, 0.0]
         self.deriv = [0.0, 0.0]
         self.integ = [0.0, 0.0]
@@ -235,8 +231,16 @@ class _ArduCopterControl:
         self.first = True
         self.att_target = [0.0, 0.0]     # attitude target and the body's tilt, as horizontal thrust (m/s^2)
         self.thrust = [0.0, 0.0]
-        self.vz_des, self.az_des = v[2], 0.0
         self.taking_off = False
+
+    def _shape_from(self, s: VehicleState | None) -> None:
+        """The input shaping starts from the vehicle's present motion with no desired acceleration."""
+        p = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.p_world)
+        v = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.v_world)
+        self.pos_des = [p[0], p[1]]
+        self.vel_des = [v[0], v[1]]
+        self.acc_des = [0.0, 0.0]
+        self.vz_des, self.az_des = v[2], 0.0
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
              takeoff: bool = False) -> tuple[np.ndarray, tuple]:
@@ -245,10 +249,7 @@ class _ArduCopterControl:
         if self.taking_off and not takeoff:
             # The takeoff handed over (a setpoint, its end): ArduCopter starts the new submode's shaping from the
             # present motion with no desired acceleration (init_NE_controller), not from the takeoff's hard stop.
-            self.pos_des = [float(s.p_world[0]), float(s.p_world[1])]
-            self.vel_des = [float(s.v_world[0]), float(s.v_world[1])]
-            self.acc_des = [0.0, 0.0]
-            self.vz_des, self.az_des = float(s.v_world[2]), 0.0
+            self._shape_from(s)
         self.taking_off = takeoff
         jerk, a_max = (TAKEOFF_JERK_MPS3, self.lean_accel_max) if takeoff else (c.PSC_JERK_XY, self.accel_max)
         # Input shaping (input_vel_accel_NE_m): move the desired state on, then shape towards the command.
