@@ -179,7 +179,8 @@ class Service:
                                command_attempts=s.command_attempts, signing=self.signing, autopilot=s.autopilot)
             try:
                 await link.connect(timeout_s=max(1.0, min(5.0, deadline - loop.time())))
-                await link.request_streams()
+                link.keep_streams()
+                await link.wait_for_clock(timeout_s=max(1.0, min(5.0, deadline - loop.time())))
                 log.info("connected to the autopilot on %s (system %d, %s profile)", link.spec, link.target[0],
                          link.profile.name)
                 self.supervisor.use_profile(link.profile)

@@ -25,7 +25,7 @@ class LinkSettings:
     component_id: int = DEFAULT_COMPONENT
     setpoint_rate_hz: float = 20.0            # velocity setpoints resent at this rate while in control
     setpoint_hold_s: float = 0.5              # a setpoint older than this is replaced by a stop
-    heartbeat_timeout_s: float = 3.0          # no autopilot heartbeat for this long: link lost
+    heartbeat_timeout_s: float = 5.0          # no autopilot heartbeat for this long: link lost (5 missed at 1 Hz)
     connect_timeout_s: float = 60.0           # give up (exit 1, systemd restarts us) after this long
     ack_timeout_s: float = 1.0
     command_attempts: int = 3

@@ -134,7 +134,9 @@ def test_pilot_taking_over_stops_the_setpoints_at_once_and_takeoff_resumes(rig):
 def test_autopilot_link_lost_stops_commanding_then_reconnects_and_resumes(rig):
     take_off(rig)
     rig.mavlink.silent()
-    rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 6.0, "link declared lost")
+    # Declared lost heartbeat_timeout_s after the last heartbeat, which came up to 1 s before the silence.
+    rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected,
+                 rig.config.service.link.heartbeat_timeout_s + 2.0, "link declared lost")
     assert not rig.service.supervisor.in_control
     rig.mavlink.resume()
     rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "reconnected")

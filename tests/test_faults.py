@@ -28,9 +28,9 @@ from tests.test_app import TAKEOFF_TO_TRACKING_S, deck_offset_m, take_off
 def take_off_over_a_lossy_link(rig: Rig) -> None:
     """As a ground station on a lossy radio does: the takeoff signal again while the vehicle is still on the
     deck (each signal is 3 sends; at 10 % loss each way all 3 are lost about once in 140 signals)."""
-    # Connecting is not what these tests check, and over this link it once took longer than 10 s (1 run in 11
-    # alone, and in a full suite): the wait is 30 s; why it is slow is an open defect (closing note, 2026-12-17).
-    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 30.0, "connected")
+    # Over this link connecting took 4-14 s of sim time while the stream requests waited for their acks one by
+    # one; they go on in the background now (MavlinkLink.keep_streams), and connecting takes about 1 s.
+    rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
     rig.wait_for(lambda: rig.service.preflight() == [], 10.0, "preflight checks pass")
     for _ in range(5):
         if rig.signal_quietly("takeoff") == "ACCEPTED" or rig.service.supervisor.pipeline.state.value != "LANDED":
@@ -270,16 +270,17 @@ def test_the_companion_tracks_through_a_lossy_delayed_link_with_garbage_and_drop
 
 
 def test_a_link_outage_in_flight_stops_commanding_then_the_link_returns_and_it_tracks_again():
-    # The radio out of range for 5 s at t = 30 s; the flight is tracking by then (it is at about t = 10 s).
-    rig = Rig(dataclasses.replace(Scenario(), faults=Faults(link=LinkFaults(outages=(30.0, 5.0)))))
+    # The radio out of range for 8 s at t = 30 s; the flight is tracking by then (it is at about t = 10 s).
+    # 8 s: longer than the heartbeat timeout (5 s), which a shorter outage does not reach by design.
+    rig = Rig(dataclasses.replace(Scenario(), faults=Faults(link=LinkFaults(outages=(30.0, 8.0)))))
     try:
         take_off(rig)
         assert rig.world.t < 29.0, "not tracking before the outage: the test's schedule needs a later one"
         rig.wait_for(lambda: rig.world.t >= 30.0, 30.0, "the outage")
-        rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 5.0, "link declared lost")
-        assert 30.0 <= rig.world.t < 35.0 and not rig.service.supervisor.in_control
+        rig.wait_for(lambda: rig.service.link is None or not rig.service.link.connected, 8.0, "link declared lost")
+        assert 30.0 <= rig.world.t < 38.0 and not rig.service.supervisor.in_control
         rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 15.0, "reconnected")
-        assert rig.world.t >= 35.0                                          # not before the link came back
+        assert rig.world.t >= 38.0                                          # not before the link came back
         rig.wait_state("TRACKING", 20.0)
         assert rig.world.contact is None and rig.runner.server.link_faults.lost > 0
         rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")

@@ -251,6 +251,64 @@ def test_a_command_never_acked_is_resent_with_confirmation_plus_one_then_times_o
     run(scenario())
 
 
+def test_stream_requests_go_on_in_the_background_until_each_is_acknowledged(monkeypatch):
+    # A lossy radio loses requests and acks: connecting does not wait on them, and what was not acknowledged is
+    # asked for again (here: ATTITUDE is acked at once, LOCAL_POSITION_NED only from its third request on).
+    monkeypatch.setattr("companion.mavlink.link.STREAM_RETRY_S", 0.02)
+    async def scenario():
+        autopilot = UdpAutopilot()
+        link, connecting = await udp_link(autopilot, ack_timeout_s=0.02, command_attempts=1)
+        try:
+            autopilot.send(autopilot.heartbeat())
+            await connecting
+            link.keep_streams({"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0})
+            assert link.connected and link.streams_pending == {"ATTITUDE", "LOCAL_POSITION_NED"}
+            asked = {mavlink.MAVLINK_MSG_ID_ATTITUDE: 0, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0}
+            done = 0
+            async def answer():
+                nonlocal done
+                while link.streams_pending:
+                    for m in autopilot.poll()[done:]:
+                        if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                            asked[int(m.param1)] += 1
+                            if int(m.param1) == mavlink.MAVLINK_MSG_ID_ATTITUDE or asked[int(m.param1)] >= 3:
+                                autopilot.send(autopilot.mav.command_ack_encode(m.command, mavlink.MAV_RESULT_ACCEPTED))
+                    done = len(autopilot.received)
+                    await asyncio.sleep(0.002)
+            await asyncio.wait_for(answer(), WALL_S)
+            assert asked == {mavlink.MAVLINK_MSG_ID_ATTITUDE: 1, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 3}
+            assert link.connected
+        finally:
+            link.close()
+            autopilot.close()
+
+    run(scenario())
+
+
+def test_waiting_for_the_autopilots_clock_ends_with_its_first_timestamped_message_or_fails_clearly():
+    async def scenario():
+        autopilot = UdpAutopilot()
+        link, connecting = await udp_link(autopilot)
+        try:
+            autopilot.send(autopilot.heartbeat())
+            await connecting
+            with pytest.raises(LinkError, match="no timestamped message from the autopilot"):
+                await link.wait_for_clock(timeout_s=0.05)                  # a heartbeat carries no time
+            autopilot.send(autopilot.attitude(12_000))
+            await link.wait_for_clock(timeout_s=WALL_S)
+            assert link.autopilot_time() == pytest.approx(12.0, abs=0.5)
+        finally:
+            link.close()
+            autopilot.close()
+
+    run(scenario())
+
+
+def test_an_unknown_stream_is_refused_before_anything_is_sent():
+    with pytest.raises(LinkError, match="unknown message 'NO_SUCH_MESSAGE'"):
+        MavlinkLink().keep_streams({"ATTITUDE": 50.0, "NO_SUCH_MESSAGE": 1.0})
+
+
 def test_status_text_and_named_values_reach_the_ground_station_side():
     async def scenario():
         autopilot = UdpAutopilot()

@@ -90,6 +90,7 @@ OPERATOR_COMMANDS = {
 }
 
 HEARTBEAT_PERIOD_S = 1.0
+STREAM_RETRY_S = 1.0               # keep_streams: a stream request not acknowledged is sent again after this
 TIMESYNC_PERIOD_S = 1.0
 TIMESYNC_LEARNING_PERIOD_S = 0.05   # wall clock, until the timeline has fitted its rate
 POLL_S = 0.005                  # the fallback reader's period (wall clock)
@@ -285,6 +286,7 @@ class MavlinkLink:
         self._closed_reason: str | None = None
         self._reader_fd: int | None = None
         self._tasks: set[asyncio.Task] = set()
+        self.streams_pending: set[str] = set()            # keep_streams: requests not acknowledged yet
         self._stream_task: asyncio.Task | None = None
         self._setpoint: _Setpoint | None = None
         self._autopilot_seen: asyncio.Future | None = None
@@ -460,6 +462,15 @@ class MavlinkLink:
         if t is None:
             raise LinkError(f"autopilot time on {self.spec} is not known yet: no timestamped message so far")
         return t
+
+    async def wait_for_clock(self, timeout_s: float) -> None:
+        """Until autopilot_time() can answer (a timestamped message has come); LinkError after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while self._now() is None:
+            if time.monotonic() >= deadline or self._closed_reason is not None:
+                raise LinkError(self._closed_reason or f"no timestamped message from the autopilot on {self.spec} "
+                                                       f"within {timeout_s:g} s of its heartbeat")
+            await asyncio.sleep(0.01)
 
     def _now(self) -> float | None:
         return self.timeline.at(time.monotonic())
@@ -904,22 +915,57 @@ class MavlinkLink:
         raise LinkError(f"perform: unknown request {request!r}")
 
     async def request_streams(self, rates_hz: Mapping[str, float] | None = None) -> dict[str, CommandResult]:
-        """SET_MESSAGE_INTERVAL for each message (name -> Hz of autopilot time; <= 0 turns it off).
-        Defaults: DEFAULT_STREAM_RATES_HZ. Unknown names raise before anything is sent."""
-        rates_hz = DEFAULT_STREAM_RATES_HZ if rates_hz is None else rates_hz
-        ids = {}
-        for name, hz in rates_hz.items():
-            ids[name] = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
-            if ids[name] is None:
-                raise LinkError(f"request_streams: unknown message {name!r}")
-            if not math.isfinite(hz):
-                raise LinkError(f"request_streams: rate {hz!r} for {name} is not a number of Hz")
-        return {name: await self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, ids[name],
-                                          1e6 / hz if hz > 0 else -1)
-                for name, hz in rates_hz.items()}
+        """SET_MESSAGE_INTERVAL for each message (name -> Hz of autopilot time; <= 0 turns it off), one after
+        the other; CommandTimeout if one is never acknowledged. Defaults: DEFAULT_STREAM_RATES_HZ. Unknown names
+        raise before anything is sent."""
+        return {name: await self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, *params)
+                for name, params in _stream_requests(rates_hz).items()}
+
+    def keep_streams(self, rates_hz: Mapping[str, float] | None = None) -> None:
+        """request_streams in the background: a message not acknowledged is asked for again every
+        STREAM_RETRY_S until it is (streams_pending names those still waiting). Over a radio losing 10 % each
+        way, the requests one after the other with their 1 s ack timeouts took 2-5 s, and a request that lost
+        all its attempts tore the connection down to start again; the telemetry is what the preflight checks
+        wait for, not the acks. Unknown names raise at once."""
+        requests = _stream_requests(rates_hz)
+        self.streams_pending = set(requests)
+        self._spawn(self._keep_streams(requests))
+
+    async def _keep_streams(self, requests: dict[str, tuple[float, float]]) -> None:
+        while True:
+            for name, params in requests.items():
+                if name not in self.streams_pending:
+                    continue
+                try:
+                    result = await self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, *params)
+                except CommandTimeout:
+                    continue
+                self.streams_pending.discard(name)
+                if not result.accepted:
+                    log.warning("MAVLink %s: the autopilot refused the %s stream (%s)", self.spec, name, result.result)
+            if not self.streams_pending:
+                return
+            log.warning("MAVLink %s: stream requests not acknowledged (%s); asking again in %g s", self.spec,
+                        ", ".join(sorted(self.streams_pending)), STREAM_RETRY_S)
+            await asyncio.sleep(STREAM_RETRY_S)
 
     async def _request_message(self, name: str) -> None:
         try:
             await self._command(mavlink.MAV_CMD_REQUEST_MESSAGE, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
         except LinkError as exc:
             log.warning("%s request failed: %s", name, exc)
+
+
+def _stream_requests(rates_hz: Mapping[str, float] | None) -> dict[str, tuple[float, float]]:
+    """SET_MESSAGE_INTERVAL's (message id, interval in us; -1: off) for each name -> Hz (default
+    DEFAULT_STREAM_RATES_HZ); LinkError for an unknown message or a rate that is not a number."""
+    rates_hz = DEFAULT_STREAM_RATES_HZ if rates_hz is None else rates_hz
+    requests = {}
+    for name, hz in rates_hz.items():
+        message_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if message_id is None:
+            raise LinkError(f"request_streams: unknown message {name!r}")
+        if not math.isfinite(hz):
+            raise LinkError(f"request_streams: rate {hz!r} for {name} is not a number of Hz")
+        requests[name] = (float(message_id), 1e6 / hz if hz > 0 else -1.0)
+    return requests
