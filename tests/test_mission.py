@@ -109,6 +109,27 @@ def test_the_gated_descent_holds_while_off_the_centre_and_enters_the_final_desce
     assert m.step(inputs(0.35, measured_error_m=0.3, **low)).vz_mps == 0.0    # in the final descent too
 
 
+def test_a_final_descent_held_by_the_gate_counts_its_time_again_and_takes_the_ground_reading_as_explained():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
+    m = Mission(MissionConfig(final_descent=True, final_ground_persist_s=0.1), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    low = dict(height_m=0.9, range_m=0.9, final_entry_m=1.0)
+    m.step(inputs(0.0, measured_error_m=0.1, **low))
+    deadline = m.m.final_deadline
+    assert deadline is not None                                         # committed at 0.9 m
+    # The deck speeds up under the UAV: the error opens, the gate holds, the rangefinder's ray leaves the deck.
+    held = dict(low, measured_error_m=0.4, on_ground_reading=True)
+    for t in (0.5, 1.0, 2.0, deadline + 1.0):
+        out = m.step(inputs(t, **held))
+        assert out.state == State.LANDING and out.vz_mps == 0.0
+    assert m.m.final_deadline > deadline + 1.0                          # counted from where it holds
+    # Caught up: the full rate again, and now a ground reading is evidence.
+    m.step(inputs(deadline + 1.1, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
+    out = m.step(inputs(deadline + 1.25, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
+    assert out.state == State.RELOCALIZING
+    assert any("reads the ground" in str(e) for e in out.events)
+
+
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():
     m = mission(State.LANDING, landing_error_persist_s=0.1)
     spike = dict(range_m=0.6, height_m=0.6, measured_error_m=0.4)
@@ -164,6 +185,20 @@ def test_contact_without_the_autopilots_landed_state_climbs_off_after_the_confir
     out = m.step(inputs(8.1, signals={Signal.LAND}, height_m=CONTROL.tracking_height_m,
                         range_m=CONTROL.tracking_height_m))
     assert out.state == State.LANDING                                    # back at height, it lands again
+
+
+def test_a_surface_under_the_rangefinder_that_never_gives_a_contact_climbs_off_after_the_confirm_time():
+    # The deck's estimate went stale while the deck was too close to be seen: its speed (2.5 m/s) never matches
+    # the UAV's (0.5 m/s, carried by the deck), so no contact; the landing must not wait on the deck for ever.
+    m = mission(State.LANDING, touchdown_confirm_s=5.0)
+    deck = dict(seen=False, range_m=0.01, height_m=0.01, vz_uav_mps=0.0, v_uav_world=(0.5, 0.0),
+                v_platform_world=(2.5, 0.0))
+    for t in (1.0, 2.0, 4.0, 5.9):
+        out = m.step(inputs(t, **deck))
+        assert out.state == State.LANDING and out.ride and not any(str(e).startswith("contact") for e in out.events)
+    out = m.step(inputs(6.1, **deck))                                    # 5.1 s on the surface
+    assert out.state == State.TRACKING and out.vz_mps < 0 and out.horizontal and not out.ride
+    assert any("the rangefinder on a surface for 5 s without a contact" in str(e) for e in out.events)
 
 
 def test_contact_on_a_turning_deck_trusts_the_speed_not_the_stale_direction_of_the_estimate():

@@ -43,7 +43,9 @@ at their lower limit. The touchdown is its ON_GROUND; then the mission
 disarms, never forcing it, and the drone rides the deck. If the detector has
 not agreed `touchdown_confirm_s` after contact, the UAV climbs off and lands
 again (the attempt counts as aborted) rather than sit on a moving deck with
-its motors running and nobody knowing why.
+its motors running and nobody knowing why. So it does when the rangefinder has
+read a surface that long without a contact (the UAV's speed never matched the
+estimate's, which goes stale while the deck is too close to be seen).
 """
 from __future__ import annotations
 
@@ -317,6 +319,12 @@ class Mission:
             if m.contact_t is None and self._contact(x):
                 m.contact_t = x.t
                 events.append(Contact())
+            if m.contact_t is None and m.low_range_since is not None and \
+                    x.t - m.low_range_since >= c.touchdown_confirm_s:
+                m.ready_to_land = False
+                self._go(State.TRACKING, events, f"the rangefinder on a surface for {c.touchdown_confirm_s:g} s "
+                                                 "without a contact: climbing off to land again")
+                return self._out(-self.control.climb_mps, True, requests, events)
             if m.contact_t is not None:
                 if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND \
                         and not self._land_detector_blind(x):
@@ -405,7 +413,13 @@ class Mission:
             within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
             m.final_deadline = x.t + within
             events.append(FinalDescent(x.height_m, within))
-        if x.on_ground_reading:
+        holding = descent_share(self.control, m.last_error_m) < 1.0
+        if holding and x.height_m is not None:
+            # The gate slows or holds the descent while the error is large (the deck sped up or turned under the
+            # UAV): the contact's time is counted again from where the full rate resumes, and the ground under
+            # the rangefinder is what the error explains (its ray leaves the deck first), not a deck gone.
+            m.final_deadline = max(m.final_deadline, x.t + self._descent_time_s(x.height_m) + c.final_contact_margin_s)
+        if x.on_ground_reading and not holding:
             m.ground_since = x.t if m.ground_since is None else m.ground_since
         else:
             m.ground_since = None
