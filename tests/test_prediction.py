@@ -1,5 +1,7 @@
 import dataclasses
 
+import math
+
 import numpy as np
 import pytest
 
@@ -139,6 +141,36 @@ def test_the_acceleration_model_predicts_a_turning_decks_velocity_ahead_better_t
             centripetal = (-v * w * np.sin(w * t), v * w * np.cos(w * t))       # v^2 / r towards the centre
             assert np.hypot(*np.subtract(est.a_world, centripetal)) < 0.75 * v * w
     assert errors["constant_acceleration"] < errors["constant_velocity"]
+
+
+def test_singers_acceleration_decays_so_an_unseen_deck_is_extrapolated_at_a_bounded_velocity():
+    # A deck speeding up at 0.5 m/s^2 from rest, seen for 2 s, then not seen for 30 s.
+    tau = 1.0
+    models = {tau_s: PlatformPredictor(PredictionConfig(q_model="white_noise", q=1.0, r=0.01,
+                                                        motion_model="constant_acceleration", acceleration_tau_s=tau_s))
+              for tau_s in (math.inf, tau)}
+    for pred in models.values():
+        for k in range(121):
+            t = k / 60
+            pred.update(t, (0.25 * t * t, 0.0))
+    t_seen = 2.0
+    constant, singer = models[math.inf].estimate(t_seen + 30.0), models[tau].estimate(t_seen + 30.0)
+    now = models[tau].estimate(t_seen)
+    assert now.a_world[0] > 0.2 and now.v_world[0] == pytest.approx(1.0, abs=0.25)
+    # Singer: the velocity gains a tau at most, and the position runs on linearly with it.
+    assert singer.v_world[0] == pytest.approx(now.v_world[0] + now.a_world[0] * tau, rel=1e-3)
+    assert singer.p_world[0] < now.p_world[0] + 30.0 * singer.v_world[0]
+    assert constant.v_world[0] > now.v_world[0] + 25.0 * now.a_world[0]           # the constant one runs away
+    # The feed-forward's velocity a lead ahead, from the same model.
+    lead = 0.7
+    expected = now.v_world[0] + now.a_world[0] * tau * (1.0 - math.exp(-lead / tau))
+    assert now.velocity_after(lead)[0] == pytest.approx(expected, rel=1e-9)
+    assert models[tau].estimate(t_seen + lead).v_world[0] == pytest.approx(expected, rel=1e-9)
+
+
+def test_a_non_positive_acceleration_time_constant_is_refused():
+    with pytest.raises(ValueError, match="acceleration_tau_s"):
+        PredictionConfig(motion_model="constant_acceleration", q_model="white_noise", acceleration_tau_s=0.0)
 
 
 def test_the_acceleration_model_needs_the_white_noise_process_model():

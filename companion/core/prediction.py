@@ -3,7 +3,12 @@
 State [x, y, vx, vy] in local NED (north, east): constant velocity, as the
 paper. A turning deck accelerates, which a constant-velocity model lags; the
 `constant_acceleration` model adds [ax, ay] (driven by white jerk), so that
-the velocity can be predicted to the time a command takes effect. The paper's settings: time
+the velocity can be predicted to the time a command takes effect. A ground
+vehicle's acceleration does not last (the UGV's speed-ups and turns end within
+seconds), and a constant acceleration extrapolated over a deck unseen for long
+runs away quadratically: `acceleration_tau_s` makes it Singer's model instead
+(the acceleration decays with that time constant, Singer 1970), which tends to
+constant velocity when the deck is not seen. The paper's settings: time
 step 0.1 s, path time 0.1 s (so the path holds the current position and one
 prediction 0.1 s ahead), Q = 2 I and R = 2 I (eq. 10). The filter runs on
 the real time between measurements. Optional robustness (default config):
@@ -17,6 +22,7 @@ position, and the gate would refuse every new measurement).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +46,8 @@ class PredictionConfig:
     reset_after_s: float = 0.0          # re-initialise when no measurement for this long; 0: never (paper)
     motion_model: str = "constant_velocity"   # paper; constant_acceleration: q is then the jerk's variance
     initial_acceleration_var: float = 0.25
+    acceleration_tau_s: float = math.inf  # constant_acceleration: the acceleration's time constant (Singer's
+                                          # model; the process noise stays the white jerk's); inf: constant
     frame_jump_m: float = 0.0           # a local-position step beyond this moves the estimate with it; 0: never (paper)
     ride_deck: bool = False             # on the deck, the UAV's own position (at its touchdown offset) is the
                                         # deck's: the estimate keeps the deck's motion for the takeoff (not the paper)
@@ -56,6 +64,9 @@ class PredictionConfig:
             raise ValueError(f"q_model: {self.q_model!r} is not one of {', '.join(Q_MODELS)}")
         if not self.gate_reset_s >= 0:
             raise ValueError(f"gate_reset_s: must be >= 0 (0: never), got {self.gate_reset_s!r}")
+        if not self.acceleration_tau_s > 0:
+            raise ValueError(f"acceleration_tau_s: must be > 0 (inf: a constant acceleration), got "
+                             f"{self.acceleration_tau_s!r}")
         if self.time_step_s <= 0 or self.path_time_s < 0:
             raise ValueError("time_step_s must be > 0 and path_time_s >= 0")
         if not 0 <= self.target_index <= round(self.path_time_s / self.time_step_s):
@@ -71,16 +82,28 @@ class PlatformEstimate:
     path_world: tuple[tuple[float, float], ...]   # path[k] = position k * time_step ahead
     target_world: tuple[float, float]     # the path point the controller chases
     a_world: tuple[float, float] = (0.0, 0.0)   # acceleration (constant_acceleration; else 0)
+    a_tau_s: float = math.inf                   # the acceleration's time constant (PredictionConfig)
 
     def velocity_after(self, lead_s: float) -> tuple[float, float]:
         """The velocity lead_s after t, as the motion model predicts it."""
-        return self.v_world[0] + lead_s * self.a_world[0], self.v_world[1] + lead_s * self.a_world[1]
+        gain = _acceleration_reach(lead_s, self.a_tau_s)[1]
+        return self.v_world[0] + gain * self.a_world[0], self.v_world[1] + gain * self.a_world[1]
 
 
-def _F(dt: float, order: int = 2) -> np.ndarray:
-    """Transition over dt of the state [x, y, vx, vy(, ax, ay)]: order 2 (constant velocity) or 3."""
-    per_axis = ((1.0, dt, 0.5 * dt * dt), (0.0, 1.0, dt), (0.0, 0.0, 1.0))
+def _F(dt: float, order: int = 2, tau_s: float = math.inf) -> np.ndarray:
+    """Transition over dt of the state [x, y, vx, vy(, ax, ay)]: order 2 (constant velocity) or 3, with the
+    acceleration constant (tau_s inf) or decaying with time constant tau_s (Singer's model)."""
+    reach_p, reach_v, keep = _acceleration_reach(dt, tau_s)
+    per_axis = ((1.0, dt, reach_p), (0.0, 1.0, reach_v), (0.0, 0.0, keep))
     return _per_axis_to_state([row[:order] for row in per_axis[:order]])
+
+
+def _acceleration_reach(dt: float, tau_s: float) -> tuple[float, float, float]:
+    """What an acceleration a adds over dt, per unit a: to the position, to the velocity, and what is left of it."""
+    if math.isinf(tau_s):
+        return 0.5 * dt * dt, dt, 1.0
+    gone = -math.expm1(-dt / tau_s)                        # 1 - e^(-dt / tau), exact for small dt / tau
+    return tau_s * (dt - tau_s * gone), tau_s * gone, 1.0 - gone
 
 
 def _per_axis_to_state(per_axis) -> np.ndarray:
@@ -121,7 +144,8 @@ class PlatformPredictor:
         self._rejected_since: float | None = None
         self._order = 3 if config.motion_model == "constant_acceleration" else 2
         steps = int(round(config.path_time_s / config.time_step_s))
-        self._path_F = tuple(_F(k * config.time_step_s, self._order) for k in range(steps + 1))
+        self._tau_s = config.acceleration_tau_s
+        self._path_F = tuple(_F(k * config.time_step_s, self._order, self._tau_s) for k in range(steps + 1))
 
     def reset(self) -> None:
         self.kf, self.t_last, self._rejected_since = None, None, None
@@ -156,7 +180,7 @@ class PlatformPredictor:
             return True
         dt = max(t - self.t_last, 1e-3)
         kf = self.kf
-        kf.F, kf.Q = _F(dt, self._order), self._Q(dt)
+        kf.F, kf.Q = _F(dt, self._order, self._tau_s), self._Q(dt)
         kf.predict()
         self.t_last = t
         z = np.array(p_world_xy, dtype=float)
@@ -182,7 +206,8 @@ class PlatformPredictor:
         if self.kf is None:
             return None
         c = self.config
-        x = _F(max(t - self.t_last, 0.0), self._order) @ self.kf.x
+        x = _F(max(t - self.t_last, 0.0), self._order, self._tau_s) @ self.kf.x
         path = tuple((float(p[0]), float(p[1])) for p in (F @ x for F in self._path_F))
         a = (float(x[4]), float(x[5])) if self._order == 3 else (0.0, 0.0)
-        return PlatformEstimate(t, (float(x[0]), float(x[1])), (float(x[2]), float(x[3])), path, path[c.target_index], a)
+        return PlatformEstimate(t, (float(x[0]), float(x[1])), (float(x[2]), float(x[3])), path, path[c.target_index], a,
+                                self._tau_s)
