@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.core.detection import Detection, DetectionConfig, PlatformDetector
+from companion.core.detection import Detection, DetectionConfig, PlatformDetector, box_around
 
 from sitl_mock.sim.camera import GROUND_TEXTURES, CameraConfig, DownwardCamera, GroundDistractor
 from sitl_mock.sim.platform import PlatformConfig, PlatformPose
@@ -257,8 +257,8 @@ def _least_ms(run, repeats: int = _TIMING_REPEATS) -> float:
 
 def speed_frames(n: int = 300, seed: int = 1) -> list[tuple[_Frame, tuple[float, float, float, float] | None]]:
     """Whole-deck frames above 1.5 m (textured ground, tilt, noise), each with the search box a tracking
-    pipeline would pass (None where the whole-frame search finds no deck): the last detection's box grown as the pipeline grows it (half its size, at least
-    24 px), the deck moved by 4 px between frames (0.24 m/s at 4 m, one 60 Hz frame)."""
+    pipeline would pass (None where the whole-frame search finds no deck): the last detection's box grown as the pipeline grows it
+    (detection.roi_grow of its size, at least roi_margin_px), the deck moved by 4 px between frames (0.24 m/s at 4 m, one 60 Hz frame)."""
     detector = PlatformDetector(DetectionConfig())
     out = []
     for f in make_frames(n, 0, seed):
@@ -268,10 +268,9 @@ def speed_frames(n: int = 300, seed: int = 1) -> list[tuple[_Frame, tuple[float,
         if found is None:
             out.append((f, None))
             continue
-        us, vs = zip(*found.corners_px)
+        u0, v0, u1, v1 = box_around(found, detector.config.roi_grow, detector.config.roi_margin_px)
         shift = 4.0
-        grow = max(0.5 * max(max(us) - min(us), max(vs) - min(vs)), 24.0)
-        out.append((f, (min(us) - grow + shift, min(vs) - grow - shift, max(us) + grow + shift, max(vs) + grow - shift)))
+        out.append((f, (u0 + shift, v0 - shift, u1 + shift, v1 - shift)))
     return out
 
 
