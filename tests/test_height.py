@@ -9,12 +9,17 @@ FUSED, RAW = HeightConfig(), HeightConfig(source="rangefinder")
 
 def test_beam_on_the_deck_reads_the_height_above_the_deck():
     h = height_above_deck(FUSED, 4.0, 0.05, 0.0, 0.0, alt_above_home_m=4.03)
-    assert h.height_m == pytest.approx(4.0) and h.source == "deck"
+    assert h.height_m == pytest.approx(4.0) and h.source == "deck" and h.by_altitude
 
 
 def test_beam_beside_the_deck_reads_the_ground_and_is_corrected():
     h = height_above_deck(FUSED, 4.5, 0.05, 0.0, 0.0, alt_above_home_m=3.98)
-    assert h.height_m == pytest.approx(4.0) and h.source == "ground"
+    assert h.height_m == pytest.approx(4.0) and h.source == "ground" and h.by_altitude
+
+
+def test_only_the_fused_height_tells_deck_from_ground_by_the_altitude():
+    assert not height_above_deck(RAW, 4.0, 0.05, 0.0, 0.0, 4.0).by_altitude                 # assumed the deck
+    assert not height_above_deck(FUSED, 4.0, 0.05, 0.0, 0.0, alt_above_home_m=None).by_altitude
 
 
 def test_the_paper_takes_the_raw_reading_and_jumps_at_the_edge():

@@ -199,6 +199,23 @@ def test_a_surface_under_the_rangefinder_that_never_gives_a_contact_climbs_off_a
     out = m.step(inputs(6.1, **deck))                                    # 5.1 s on the surface
     assert out.state == State.TRACKING and out.vz_mps < 0 and out.horizontal and not out.ride
     assert any("the rangefinder on a surface for 5 s without a contact" in str(e) for e in out.events)
+    # With the autopilot landed (ON_GROUND) a climb cannot lift it off in GUIDED: the landing ends there.
+    m = mission(State.LANDING, touchdown_confirm_s=5.0)
+    for t in (1.0, 2.0, 5.9):
+        assert m.step(inputs(t, landed_state=LANDED_ON_GROUND, **deck)).state == State.LANDING
+    out = m.step(inputs(6.1, landed_state=LANDED_ON_GROUND, **deck))
+    assert out.state == State.LANDED and [r.kind for r in out.requests] == ["disarm"]
+
+
+def test_contact_on_a_deck_stopped_at_a_corner_trusts_the_altitude_over_the_stale_speed_of_the_estimate():
+    # The square's corner: the deck stops to turn while the estimate, unseen this close, keeps its 1 m/s.
+    stale = dict(seen=False, range_m=0.01, height_m=0.01, vz_uav_mps=0.0, v_uav_world=(0.0, 0.0),
+                 v_platform_world=(1.0, 0.0))
+    for on_deck_reading, contact in ((False, False), (True, True)):
+        m = mission(State.LANDING)
+        m.step(inputs(1.0, on_deck_reading=on_deck_reading, **stale))
+        out = m.step(inputs(1.4, on_deck_reading=on_deck_reading, **stale))
+        assert any(str(e).startswith("contact") for e in out.events) == contact
 
 
 def test_contact_on_a_turning_deck_trusts_the_speed_not_the_stale_direction_of_the_estimate():

@@ -33,6 +33,7 @@ class HeightConfig:
 class HeightEstimate:
     height_m: float            # vertical distance from the body origin down to the deck top
     source: str                # "deck", "ground", "altitude"
+    by_altitude: bool = False  # deck or ground told apart by the altitude above home (fused), not assumed
 
 
 def height_above_deck(config: HeightConfig, range_m: float | None, range_age_s: float,
@@ -48,12 +49,12 @@ def height_above_deck(config: HeightConfig, range_m: float | None, range_age_s: 
         if alt_above_home_m is None:
             return HeightEstimate(vertical, "deck")
         if range_m <= range_min_m + 1e-6 and alt_above_home_m > range_min_m - config.platform_height_m:
-            return HeightEstimate(min(vertical, max(alt_above_home_m, 0.0)), "deck")
+            return HeightEstimate(min(vertical, max(alt_above_home_m, 0.0)), "deck", by_altitude=True)
         to_deck = abs(vertical - alt_above_home_m)
         to_ground = abs(vertical - config.platform_height_m - alt_above_home_m)
         if to_ground < to_deck:
-            return HeightEstimate(vertical - config.platform_height_m, "ground")
-        return HeightEstimate(vertical, "deck")
+            return HeightEstimate(vertical - config.platform_height_m, "ground", by_altitude=True)
+        return HeightEstimate(vertical, "deck", by_altitude=True)
     if alt_above_home_m is not None:
         return HeightEstimate(alt_above_home_m, "altitude")
     return None

@@ -33,8 +33,9 @@ default minimum is 0.2 m; below it DISTANCE_SENSOR reports "closer than the
 minimum"). Contact is decided from what agrees: the rangefinder at or below
 its minimum or below `touchdown_range_m` (its mounting height above the
 skids plus a margin), persistently, with the vertical speed near zero and the
-UAV's ground velocity matching the deck's estimated velocity (the deck
-carries it; the ground would stop it); or the autopilot's landed state. From
+UAV's ground speed matching the deck's estimated speed (the deck carries it;
+the ground would stop it) or the altitude above home telling the deck from the
+ground beside it; or the autopilot's landed state. From
 contact on nothing climbs: the UAV rides the deck (the velocity it has, which
 is the deck's: asking for any other makes the autopilot lean against the deck)
 and presses gently down so that the autopilot's land detector (about 1 s on
@@ -169,6 +170,7 @@ class MissionInputs:
     vz_uav_mps: float | None = None         # EKF vertical speed, down
     final_entry_m: float = 0.0              # the whole deck fits in the view above this height
     on_ground_reading: bool = False         # the rangefinder reads the ground beside the deck, not the deck
+    on_deck_reading: bool = False           # it reads the deck, told by the altitude above home (fused height)
 
 
 @dataclass(frozen=True)
@@ -321,10 +323,16 @@ class Mission:
                 events.append(Contact())
             if m.contact_t is None and m.low_range_since is not None and \
                     x.t - m.low_range_since >= c.touchdown_confirm_s:
-                m.ready_to_land = False
-                self._go(State.TRACKING, events, f"the rangefinder on a surface for {c.touchdown_confirm_s:g} s "
-                                                 "without a contact: climbing off to land again")
-                return self._out(-self.control.climb_mps, True, requests, events)
+                if x.landed_state == LANDED_ON_GROUND:
+                    # The autopilot has landed where the checks could not tell: a climb in GUIDED cannot lift it
+                    # off now (ArduCopter takes off only on NAV_TAKEOFF), so the landing ends here.
+                    m.contact_t = x.t
+                    events.append(Contact())
+                else:
+                    m.ready_to_land = False
+                    self._go(State.TRACKING, events, f"the rangefinder on a surface for {c.touchdown_confirm_s:g} s "
+                                                     "without a contact: climbing off to land again")
+                    return self._out(-self.control.climb_mps, True, requests, events)
             if m.contact_t is not None:
                 if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND \
                         and not self._land_detector_blind(x):
@@ -384,6 +392,11 @@ class Mission:
             return False
         if x.vz_uav_mps is not None and abs(x.vz_uav_mps) > c.touchdown_vz_max_mps:
             return False
+        if x.on_deck_reading:
+            # The altitude above home says the surface is the deck (the ground is platform_height_m lower): the
+            # estimate's speed may be stale (the square's corner: the deck stopped to turn 9 s while the estimate,
+            # unseen this close, kept its 1 m/s) and is not needed.
+            return True
         if x.v_uav_world is not None and x.v_platform_world is not None:
             # Speeds, not velocities: the ground stops the UAV, the deck carries it at its speed; the estimate's
             # direction goes stale unseen on a turning deck (real SITL, ship at 1 m/s: a contact refused for 76 s

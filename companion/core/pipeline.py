@@ -168,6 +168,7 @@ class Pipeline:
             vz_uav_mps=tel.v_local[2] if tel.v_local is not None else None,
             final_entry_m=self._final_entry_m,
             on_ground_reading=height is not None and height.source == "ground",
+            on_deck_reading=height is not None and height.by_altitude and height.source == "deck",
         ))
 
         error = self._target_error(estimate, tel) if out.horizontal else None
