@@ -1,0 +1,161 @@
+"""The lockstep soak: one life-long flight of many cycles, unattended and resumable, with the process's
+resident memory sampled over time.
+
+Usage: python -m sitl_mock.lab.soak --state DIR [--cycles 1000] [--seed 1] [--controller default]
+                                    [--checkpoint-s 600]
+
+Flies the life-long campaign's flight (`sitl-mock campaign --scenario lifelong`: the paper's path and
+speeds, every frame rendered and detected at 60 Hz) for --cycles cycles. Every --checkpoint-s of simulated
+time the whole flight is pickled to DIR/flight.pickle (written beside it and renamed, so an interruption
+leaves the last whole checkpoint) and a line goes to DIR/samples.jsonl: simulated time, wall time since
+this process started, the process's resident memory (VmRSS) and the attempts so far. Started again with
+the same DIR and settings, it goes on from the checkpoint (lockstep is deterministic: the cycles flown
+since the checkpoint come out the same again). At the end it prints the figures: attempts, landings on
+the deck, touchdowns beside it, and RSS after the first 10 minutes of wall time against its largest
+value since (issue "Reliability and security": less than 20 MB of growth).
+
+No flight log is written: a CSV row per frame would be 120 MB for 1000 cycles (the service's logs are
+capped by `service.log`; this harness has no such cap).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs
+from sitl_mock.lab.harness import LockstepFlight
+from sitl_mock.lab.scenarios import campaign_base
+
+SETTLED_WALL_S = 600.0      # memory grows while caches fill: growth is counted after the first 10 minutes
+
+
+@dataclass(frozen=True)
+class SoakSettings:
+    cycles: int = 1000
+    seed: int = 1
+    controller: str = "default"
+    checkpoint_s: float = 600.0     # simulated seconds between checkpoints
+
+
+@dataclass(frozen=True)
+class Sample:
+    sim_t: float
+    wall_s: float                   # since the process that took it started
+    rss_mb: float
+    attempts: int
+    landed: int
+    process: int                    # 0 for the first process, 1 after the first resume, ...
+
+
+def rss_mb() -> float:
+    """This process's resident set (VmRSS), MB; nan where /proc is not there."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def new_flight(s: SoakSettings) -> LockstepFlight:
+    job = campaign_jobs(CampaignSettings(scenario="lifelong", cycles=s.cycles, seed=s.seed, controller=s.controller),
+                        campaign_base(None))[0]
+    return LockstepFlight(job.scenario, job.config, job.cycles, job.seed, job.max_sim_s, autopilot=job.autopilot)
+
+
+def run_soak(state: Path, s: SoakSettings, stop_after_checkpoints: int | None = None) -> LockstepFlight:
+    """Fly (or go on flying) the soak in state; returns the flight, finished unless stop_after_checkpoints
+    checkpoints were written first (for the tests: an interruption)."""
+    state.mkdir(parents=True, exist_ok=True)
+    settings_file, flight_file, samples_file = state / "settings.json", state / "flight.pickle", state / "samples.jsonl"
+    if settings_file.exists():
+        saved = SoakSettings(**json.loads(settings_file.read_text()))
+        if saved != s:
+            raise SystemExit(f"soak: {state} holds a soak of other settings ({saved}); use another --state")
+    else:
+        settings_file.write_text(json.dumps(asdict(s)))
+    if flight_file.exists():
+        with open(flight_file, "rb") as f:
+            flight = pickle.load(f)
+    else:
+        flight = new_flight(s)
+    process = len({json.loads(line)["process"] for line in _lines(samples_file)})
+    wall0 = time.monotonic()
+    written = 0
+    next_checkpoint = flight.world.t + s.checkpoint_s
+    while not flight.finished:
+        flight.step()
+        if flight.world.t >= next_checkpoint or flight.finished:
+            _checkpoint(flight, flight_file)
+            results = flight.judge.results
+            sample = Sample(flight.world.t, time.monotonic() - wall0, rss_mb(), len(results),
+                            sum(a.success for a in results), process)
+            with open(samples_file, "a") as f:
+                f.write(json.dumps(asdict(sample)) + "\n")
+            next_checkpoint = flight.world.t + s.checkpoint_s
+            written += 1
+            if stop_after_checkpoints is not None and written >= stop_after_checkpoints and not flight.finished:
+                return flight
+    return flight
+
+
+def _checkpoint(flight: LockstepFlight, path: Path) -> None:
+    partial = path.with_suffix(".partial")
+    with open(partial, "wb") as f:
+        pickle.dump(flight, f, protocol=pickle.HIGHEST_PROTOCOL)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(partial, path)
+
+
+def _lines(path: Path) -> list[str]:
+    return [line for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def report(state: Path, flight: LockstepFlight) -> str:
+    samples = [Sample(**json.loads(line)) for line in _lines(state / "samples.jsonl")]
+    result = flight.result()
+    attempts = result.attempts
+    landed = sum(a.success for a in attempts)
+    beside = sum(a.surface == "ground" for a in attempts)
+    rows = [f"soak {state}: {len(attempts)} attempts, {landed} landed on the deck, {beside} touchdowns beside it, "
+            f"{result.crashes} crashes, {result.relocalizations} re-localizations; {flight.world.t:.0f} s simulated, "
+            f"{len({x.process for x in samples})} process(es)"]
+    for process in sorted({x.process for x in samples}):
+        mine = [x for x in samples if x.process == process]
+        settled = [x for x in mine if x.wall_s >= SETTLED_WALL_S]
+        if not settled:
+            rows.append(f"  process {process}: {mine[-1].wall_s:.0f} s of wall time, RSS {mine[-1].rss_mb:.1f} MB "
+                        f"(under {SETTLED_WALL_S:g} s: no growth counted)")
+            continue
+        first, peak = settled[0], max(x.rss_mb for x in settled)
+        rows.append(f"  process {process}: RSS {first.rss_mb:.1f} MB at {first.wall_s:.0f} s of wall time, largest "
+                    f"since {peak:.1f} MB (growth {peak - first.rss_mb:+.1f} MB over {settled[-1].wall_s - first.wall_s:.0f} s)")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitl_mock.lab.soak", description=__doc__.split("\n\n")[0])
+    p.add_argument("--state", type=Path, required=True, help="folder of the checkpoint and the samples")
+    p.add_argument("--cycles", type=int, default=SoakSettings.cycles)
+    p.add_argument("--seed", type=int, default=SoakSettings.seed)
+    p.add_argument("--controller", default=SoakSettings.controller)
+    p.add_argument("--checkpoint-s", type=float, default=SoakSettings.checkpoint_s)
+    args = p.parse_args(argv)
+    if args.cycles < 1 or not args.checkpoint_s > 0:
+        p.error("--cycles must be >= 1 and --checkpoint-s > 0")
+    flight = run_soak(args.state, SoakSettings(args.cycles, args.seed, args.controller, args.checkpoint_s))
+    print(report(args.state, flight))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
