@@ -119,15 +119,27 @@ def test_a_final_descent_held_by_the_gate_counts_its_time_again_and_takes_the_gr
     assert deadline is not None                                         # committed at 0.9 m
     # The deck speeds up under the UAV: the error opens, the gate holds, the rangefinder's ray leaves the deck.
     held = dict(low, measured_error_m=0.4, on_ground_reading=True)
-    for t in (0.5, 1.0, 2.0, deadline + 1.0):
+    for t in (deadline - 0.9, deadline - 0.5, deadline + 0.5):          # held 1.4 s, past the first deadline
         out = m.step(inputs(t, **held))
         assert out.state == State.LANDING and out.vz_mps == 0.0
-    assert m.m.final_deadline > deadline + 1.0                          # counted from where it holds
+    assert m.m.final_deadline > deadline + 0.5                          # counted from where it holds
     # Caught up: the full rate again, and now a ground reading is evidence.
-    m.step(inputs(deadline + 1.1, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
-    out = m.step(inputs(deadline + 1.25, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
+    m.step(inputs(deadline + 0.6, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
+    out = m.step(inputs(deadline + 0.75, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
     assert out.state == State.RELOCALIZING
     assert any("reads the ground" in str(e) for e in out.events)
+
+
+def test_a_final_descent_held_longer_than_final_hold_max_s_climbs_off():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
+    m = Mission(MissionConfig(final_descent=True, final_hold_max_s=1.5), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    low = dict(height_m=0.9, range_m=0.9, final_entry_m=1.0)
+    m.step(inputs(0.0, measured_error_m=0.1, **low))
+    for t in (0.1, 0.8, 1.55):                                           # held from 0.1 s
+        assert m.step(inputs(t, measured_error_m=0.4, **low)).state == State.LANDING
+    out = m.step(inputs(1.65, measured_error_m=0.4, **low))
+    assert out.state == State.RELOCALIZING and any("held off the centre for 1.5 s" in str(e) for e in out.events)
 
 
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():
