@@ -63,11 +63,9 @@ mission:                        # section 3.1
                                   # well inside the deck (measured: docs/design-notes.md); 0.35 m keeps 0.15 m to
                                   # the deck's edge (half side 0.5 m)
   landing_error_below_m: 0.7
-  landing_error_persist_s: 1.0    # (differs) only an error that lasts 1 s aborts: single-frame outliers of a
-                                  # clipped deck 0.5 m below the camera aborted landings whose true error was
-                                  # 0.21 m (0.1 s was enough for those); and the descent gate holds the height
-                                  # while the error is large, so the PI has a second to catch a deck that sped
-                                  # up (random paths: 50 -> 51 of 51, docs/design-notes.md)
+  landing_error_persist_s: 0.1    # (differs) only an error that lasts 0.1 s (6 frames) aborts: single-frame
+                                  # outliers of a clipped deck 0.5 m below the camera aborted landings whose
+                                  # true error was 0.21 m (docs/design-notes.md)
   final_descent: true             # (differs) below the height where the whole deck fits in the view (0.73 m
                                   # aligned, 0.96 m at 45 deg with this camera), losing sight is expected: fly the
                                   # deck's estimate down, abort only on evidence (no contact in time, the

@@ -109,39 +109,6 @@ def test_the_gated_descent_holds_while_off_the_centre_and_enters_the_final_desce
     assert m.step(inputs(0.35, measured_error_m=0.3, **low)).vz_mps == 0.0    # in the final descent too
 
 
-def test_a_final_descent_held_by_the_gate_counts_its_time_again_and_takes_the_ground_reading_as_explained():
-    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
-    m = Mission(MissionConfig(final_descent=True, final_ground_persist_s=0.1), gated, State.LANDING)
-    m.m.last_seen_t = 0.0
-    low = dict(height_m=0.9, range_m=0.9, final_entry_m=1.0)
-    m.step(inputs(0.0, measured_error_m=0.1, **low))
-    deadline = m.m.final_deadline
-    assert deadline is not None                                         # committed at 0.9 m
-    # The deck speeds up under the UAV: the error opens, the gate holds, the rangefinder's ray leaves the deck.
-    held = dict(low, measured_error_m=0.4, on_ground_reading=True)
-    for t in (deadline - 0.9, deadline - 0.5, deadline + 0.5):          # held 1.4 s, past the first deadline
-        out = m.step(inputs(t, **held))
-        assert out.state == State.LANDING and out.vz_mps == 0.0
-    assert m.m.final_deadline > deadline + 0.5                          # counted from where it holds
-    # Caught up: the full rate again, and now a ground reading is evidence.
-    m.step(inputs(deadline + 0.6, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
-    out = m.step(inputs(deadline + 0.75, **dict(low, measured_error_m=0.1, on_ground_reading=True)))
-    assert out.state == State.RELOCALIZING
-    assert any("reads the ground" in str(e) for e in out.events)
-
-
-def test_a_final_descent_held_longer_than_final_hold_max_s_climbs_off():
-    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3)
-    m = Mission(MissionConfig(final_descent=True, final_hold_max_s=1.5), gated, State.LANDING)
-    m.m.last_seen_t = 0.0
-    low = dict(height_m=0.9, range_m=0.9, final_entry_m=1.0)
-    m.step(inputs(0.0, measured_error_m=0.1, **low))
-    for t in (0.1, 0.8, 1.55):                                           # held from 0.1 s
-        assert m.step(inputs(t, measured_error_m=0.4, **low)).state == State.LANDING
-    out = m.step(inputs(1.65, measured_error_m=0.4, **low))
-    assert out.state == State.RELOCALIZING and any("held off the centre for 1.5 s" in str(e) for e in out.events)
-
-
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():
     m = mission(State.LANDING, landing_error_persist_s=0.1)
     spike = dict(range_m=0.6, height_m=0.6, measured_error_m=0.4)

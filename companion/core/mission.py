@@ -102,7 +102,6 @@ class MissionConfig:
     final_descent: bool = False            # the final-descent rule below the whole-deck-in-view height
     final_contact_margin_s: float = 1.5    # contact expected within the descent law's time plus this
     final_ground_persist_s: float = 0.1    # the rangefinder on the ground (not the deck) this long: abort
-    final_hold_max_s: float = 1.5          # the descent gate holding the final descent this long: abort
     deck_fill_fraction: float = 0.5        # a view this much deck-coloured counts as seeing the deck
     request_retry_s: float = 1.0           # repeat an autopilot request that has not taken effect
 
@@ -195,7 +194,6 @@ class _Memory:
     last_request: dict[type, float] = field(default_factory=dict)
     final_deadline: float | None = None    # in the final descent: contact expected by then
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
-    held_since: float | None = None        # final descent: the gate slowing or holding it since
     contact_t: float | None = None         # LANDING: on the deck since, waiting for the autopilot's ON_GROUND
     last_error_m: float | None = None      # the last measured horizontal error (the descent gate's)
     on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
@@ -217,7 +215,7 @@ class Mission:
             self.m.low_range_since = None
         self.m.on_ground_since = None
         self.m.high_error_since = None
-        self.m.final_deadline = self.m.ground_since = self.m.held_since = None
+        self.m.final_deadline = self.m.ground_since = None
         self.m.contact_t = None
 
     def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
@@ -428,20 +426,7 @@ class Mission:
             within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
             m.final_deadline = x.t + within
             events.append(FinalDescent(x.height_m, within))
-        holding = descent_share(self.control, m.last_error_m) < 1.0
-        m.held_since = (x.t if m.held_since is None else m.held_since) if holding else None
-        if holding and x.t - m.held_since >= c.final_hold_max_s:
-            # Not caught up: the deck is driving away under a UAV below the height that sees it whole (one that
-            # held on drifted off the deck's edge and hovered 0.3 m above the ground beside it).
-            self._go(State.RELOCALIZING, events, f"final descent: held off the centre for {c.final_hold_max_s:g} s")
-            return False
-        if holding and x.height_m is not None:
-            # The gate slows or holds the descent while the error is large (the deck sped up or turned under the
-            # UAV), for at most final_hold_max_s: the contact's time is counted again from where the full rate
-            # resumes, and the ground under the rangefinder is what the error explains (its ray leaves the deck
-            # first), not a deck gone.
-            m.final_deadline = max(m.final_deadline, x.t + self._descent_time_s(x.height_m) + c.final_contact_margin_s)
-        if x.on_ground_reading and not holding:
+        if x.on_ground_reading:
             m.ground_since = x.t if m.ground_since is None else m.ground_since
         else:
             m.ground_since = None
