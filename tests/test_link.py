@@ -8,6 +8,7 @@ the wall-clock limits are only there to fail a broken test instead of hanging.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import math
 import random
@@ -199,6 +200,21 @@ async def udp_link(autopilot: UdpAutopilot, **kwargs) -> tuple[MavlinkLink, asyn
     return link, connecting
 
 
+@contextlib.asynccontextmanager
+async def udp_connected(**kwargs):
+    """An autopilot on UDP that has sent its heartbeat and a link connected to it (kwargs: the link's); both
+    closed afterwards."""
+    autopilot = UdpAutopilot()
+    link, connecting = await udp_link(autopilot, **kwargs)
+    try:
+        autopilot.send(autopilot.heartbeat())
+        await connecting
+        yield autopilot, link
+    finally:
+        link.close()
+        autopilot.close()
+
+
 def test_bad_input_is_counted_and_a_reboot_restarts_the_timeline():
     async def scenario():
         autopilot = UdpAutopilot()
@@ -234,19 +250,12 @@ def test_bad_input_is_counted_and_a_reboot_restarts_the_timeline():
 
 def test_a_command_never_acked_is_resent_with_confirmation_plus_one_then_times_out():
     async def scenario():
-        autopilot = UdpAutopilot()
-        link, connecting = await udp_link(autopilot, ack_timeout_s=0.05, command_attempts=2)
-        try:
-            autopilot.send(autopilot.heartbeat())
-            await connecting
+        async with udp_connected(ack_timeout_s=0.05, command_attempts=2) as (autopilot, link):
             with pytest.raises(CommandTimeout, match="COMPONENT_ARM_DISARM: no COMMAND_ACK from 1/1.*2 attempts"):
                 await link.arm()
             sent = [m for m in autopilot.poll() if m.get_type() == "COMMAND_LONG"]
             assert [(m.command, m.confirmation, m.param1) for m in sent] == [
                 (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0), (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 1.0)]
-        finally:
-            link.close()
-            autopilot.close()
 
     run(scenario())
 
@@ -256,11 +265,7 @@ def test_stream_requests_go_on_in_the_background_until_each_is_acknowledged(monk
     # asked for again (here: ATTITUDE is acked at once, LOCAL_POSITION_NED only from its third request on).
     monkeypatch.setattr("companion.mavlink.link.STREAM_RETRY_S", 0.02)
     async def scenario():
-        autopilot = UdpAutopilot()
-        link, connecting = await udp_link(autopilot, ack_timeout_s=0.02, command_attempts=1)
-        try:
-            autopilot.send(autopilot.heartbeat())
-            await connecting
+        async with udp_connected(ack_timeout_s=0.02, command_attempts=1) as (autopilot, link):
             link.keep_streams({"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0})
             assert link.connected and link.streams_pending == {"ATTITUDE", "LOCAL_POSITION_NED"}
             asked = {mavlink.MAVLINK_MSG_ID_ATTITUDE: 0, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0}
@@ -278,28 +283,18 @@ def test_stream_requests_go_on_in_the_background_until_each_is_acknowledged(monk
             await asyncio.wait_for(answer(), WALL_S)
             assert asked == {mavlink.MAVLINK_MSG_ID_ATTITUDE: 1, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 3}
             assert link.connected
-        finally:
-            link.close()
-            autopilot.close()
 
     run(scenario())
 
 
 def test_waiting_for_the_autopilots_clock_ends_with_its_first_timestamped_message_or_fails_clearly():
     async def scenario():
-        autopilot = UdpAutopilot()
-        link, connecting = await udp_link(autopilot)
-        try:
-            autopilot.send(autopilot.heartbeat())
-            await connecting
+        async with udp_connected() as (autopilot, link):
             with pytest.raises(LinkError, match="no timestamped message from the autopilot"):
                 await link.wait_for_clock(timeout_s=0.05)                  # a heartbeat carries no time
             autopilot.send(autopilot.attitude(12_000))
             await link.wait_for_clock(timeout_s=WALL_S)
             assert link.autopilot_time() == pytest.approx(12.0, abs=0.5)
-        finally:
-            link.close()
-            autopilot.close()
 
     run(scenario())
 
@@ -311,11 +306,7 @@ def test_an_unknown_stream_is_refused_before_anything_is_sent():
 
 def test_status_text_and_named_values_reach_the_ground_station_side():
     async def scenario():
-        autopilot = UdpAutopilot()
-        link, connecting = await udp_link(autopilot)
-        try:
-            autopilot.send(autopilot.heartbeat())
-            await connecting
+        async with udp_connected() as (autopilot, link):
             link.send_statustext("WARNING", "x" * 60)
             link.send_named_float("height", 1.5)
             with pytest.raises(LinkError, match="unknown severity 'LOUD'"):
@@ -328,9 +319,6 @@ def test_status_text_and_named_values_reach_the_ground_station_side():
             value = next(m for m in autopilot.received if m.get_type() == "NAMED_VALUE_FLOAT")
             assert (text.severity, text.text) == (mavlink.MAV_SEVERITY_WARNING, "x" * 50)
             assert (value.name, value.value) == ("height", 1.5)
-        finally:
-            link.close()
-            autopilot.close()
 
     run(scenario())
 
