@@ -46,7 +46,9 @@ not agreed `touchdown_confirm_s` after contact, the UAV climbs off and lands
 again (the attempt counts as aborted) rather than sit on a moving deck with
 its motors running and nobody knowing why. So it does when the rangefinder has
 read a surface that long without a contact (the UAV's speed never matched the
-estimate's, which goes stale while the deck is too close to be seen).
+estimate's, which goes stale while the deck is too close to be seen), unless
+the autopilot already says ON_GROUND: then the landing ends there, since a
+GUIDED climb cannot lift a landed ArduCopter.
 """
 from __future__ import annotations
 
