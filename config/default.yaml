@@ -56,6 +56,8 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
                                 # (0.7, 0.07) lockstep, 10 attempts, touchdown error 0.22 -> 0.08 m (docs/design-notes.md)
   descent_full_error_m: 0.15    # (differs) the landing descends at full rate only within 0.15 m of the centre,
   descent_hold_error_m: 0.3     # slowed to a hold at 0.3 m: on the square path every corner ran the UAV off the deck
+  descent_backoff_mps: 0.5      # (differs) at the hold below the whole-deck height, climb instead: random paths,
+                                # lockstep, 51 attempts, 47 -> 51 landed (docs/design-notes.md)
 mission:                        # section 3.1
   loss_timeout_s: 0.5
   landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,

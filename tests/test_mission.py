@@ -2,9 +2,11 @@
 
 import math
 
+import pytest
+
 from companion.core.control import ControlConfig
 from companion.core.mission import (
-    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Contact, Mission, MissionConfig, MissionInputs, PlatformLost, Signal,
+    LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, BackOff, Contact, Mission, MissionConfig, MissionInputs, PlatformLost, Signal,
     State,
 )
 from companion.core.requests import SetMode, Takeoff
@@ -107,6 +109,60 @@ def test_the_gated_descent_holds_while_off_the_centre_and_enters_the_final_desce
     out = m.step(inputs(0.3, measured_error_m=0.1, **low))
     assert out.vz_mps == 0.3 and m.m.final_deadline is not None
     assert m.step(inputs(0.35, measured_error_m=0.3, **low)).vz_mps == 0.0    # in the final descent too
+
+
+def test_backing_off_below_the_whole_deck_height_climbs_tracking_instead_of_aborting_then_commits_again():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3, descent_backoff_mps=0.5)
+    m = Mission(MissionConfig(final_descent=True, landing_error_max_m=0.35, landing_error_persist_s=0.1), gated,
+                State.LANDING)
+    m.m.last_seen_t = 0.0
+    entry = dict(final_entry_m=0.9)
+    m.step(inputs(0.0, height_m=0.6, range_m=0.6, measured_error_m=0.1, **entry))
+    assert m.m.final_deadline is not None                                     # in the final descent
+    out = m.step(inputs(0.1, height_m=0.6, range_m=0.6, measured_error_m=0.4, **entry))
+    assert out.vz_mps == -0.5 and out.horizontal and out.state == State.LANDING
+    assert [type(e) for e in out.events] == [BackOff] and m.m.final_deadline is None
+    for t in (0.2, 0.3, 0.4):    # the error rule's 0.35 m and the ray on the ground beside the deck: no abort
+        out = m.step(inputs(t, height_m=0.5 + t / 2, range_m=1.0 + t / 2, measured_error_m=0.45,
+                            on_ground_reading=True, **entry))
+        assert out.state == State.LANDING and out.vz_mps == -0.5 and out.events == ()
+    for t in (0.5, 0.8, 1.1):    # clipped, unseen: expected below the whole-deck height
+        assert m.step(inputs(t, seen=False, measured_error_m=None, height_m=0.85, range_m=0.85, **entry)).vz_mps == -0.5
+    out = m.step(inputs(1.2, measured_error_m=0.35, height_m=0.92, range_m=0.92, **entry))
+    assert out.vz_mps == 0.0 and out.state == State.LANDING                   # the whole deck in view: hold there
+    out = m.step(inputs(1.3, measured_error_m=0.1, height_m=0.92, range_m=0.92, **entry))
+    assert out.vz_mps == 0.3 and m.m.final_deadline is None                   # descending again, full rate
+    out = m.step(inputs(1.6, measured_error_m=0.1, height_m=0.85, range_m=0.85, **entry))
+    assert m.m.final_deadline is not None                                     # committed again
+
+
+def test_backing_off_ends_in_the_loss_rule_when_the_deck_stays_unseen_above_the_whole_deck_height():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3, descent_backoff_mps=0.5)
+    m = Mission(MissionConfig(final_descent=True), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    m.step(inputs(0.0, height_m=0.6, range_m=0.6, measured_error_m=0.4, final_entry_m=0.9))
+    assert m.m.backing_off
+    gone = dict(seen=False, measured_error_m=None, height_m=1.0, range_m=1.0, final_entry_m=0.9)
+    assert m.step(inputs(0.4, **gone)).state == State.LANDING
+    assert m.step(inputs(0.6, **gone)).state == State.RELOCALIZING
+
+
+def test_no_contact_while_backing_off_the_edge_of_the_deck_that_came_up_under_the_uav():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3, descent_backoff_mps=0.5)
+    m = Mission(MissionConfig(final_descent=True), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    edge = dict(height_m=0.05, range_m=0.05, final_entry_m=0.9, vz_uav_mps=0.0, on_deck_reading=True)
+    for t in (0.0, 0.2, 0.4, 0.6):                # low, still and on the deck by the altitude: all but centred
+        out = m.step(inputs(t, measured_error_m=0.45, **edge))
+        assert out.vz_mps == -0.5 and not any(isinstance(e, Contact) for e in out.events)
+    assert m.m.contact_t is None
+    m.step(inputs(0.7, measured_error_m=0.1, **edge))                         # centred: the same touch is one
+    assert m.m.contact_t is not None
+
+
+def test_a_negative_back_off_rate_is_refused():
+    with pytest.raises(ValueError, match="descent_backoff_mps"):
+        ControlConfig(descent_backoff_mps=-0.5)
 
 
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():

@@ -52,8 +52,16 @@ class ControlConfig:
     # deck's edge (the square path's corners). inf: off.
     descent_full_error_m: float = math.inf
     descent_hold_error_m: float = math.inf
+    # Below the height where the whole deck fits in the view, holding at descent_hold_error_m is blind: the deck
+    # is clipped, its estimate goes stale and the error grows on into an abort. There the landing climbs at this
+    # rate instead, with the controller on, until the error is back under the hold or the whole deck is in view
+    # (then it holds). 0: hold (not the paper's, which has no gate).
+    descent_backoff_mps: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.descent_backoff_mps < math.inf:
+            raise ValueError(f"control.descent_backoff_mps: must be a rate >= 0 (0: hold), "
+                             f"got {self.descent_backoff_mps!r}")
         if not 0.0 < self.descent_full_error_m <= self.descent_hold_error_m:
             raise ValueError(f"control.descent_full_error_m, descent_hold_error_m: need 0 < full <= hold "
                              f"(.inf: off), got {self.descent_full_error_m!r}, {self.descent_hold_error_m!r}")

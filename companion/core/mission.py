@@ -136,6 +136,18 @@ class FinalDescent:
 
 
 @dataclass(frozen=True)
+class BackOff:
+    """LANDING below the whole-deck height with the error at the hold: it climbs until the error or the view
+    allows (control.descent_backoff_mps)."""
+
+    error_m: float
+    height_m: float
+
+    def __str__(self) -> str:
+        return f"backing off: error {self.error_m:.2f} m at {self.height_m:.2f} m, below the whole-deck height"
+
+
+@dataclass(frozen=True)
 class Contact:
     """The UAV is on the deck; the touchdown follows when the autopilot's land detector agrees."""
 
@@ -151,7 +163,7 @@ class PlatformLost:
         return "platform lost: holding at the re-localization ceiling"
 
 
-Event = Transition | FinalDescent | Contact | PlatformLost
+Event = Transition | FinalDescent | BackOff | Contact | PlatformLost
 
 
 @dataclass(frozen=True)
@@ -198,6 +210,7 @@ class _Memory:
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
     contact_t: float | None = None         # LANDING: on the deck since, waiting for the autopilot's ON_GROUND
     last_error_m: float | None = None      # the last measured horizontal error (the descent gate's)
+    backing_off: bool = False              # LANDING: climbing below the whole-deck height, the error at the hold
     on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
 
 
@@ -280,11 +293,16 @@ class Mission:
                 return self._out(-self.control.climb_mps, follow, requests, events)
 
         on_deck = on_deck_range or x.landed_state == LANDED_ON_GROUND    # the camera cannot see the deck it sits on
+        backing_off = self.state == State.LANDING and self._backs_off(x)
+        if backing_off and not m.backing_off:
+            events.append(BackOff(m.last_error_m, x.height_m))
+        m.backing_off = backing_off
         final = self.state == State.LANDING and self._final_descent(x, events)
         if self.state in (State.TRACKING, State.LANDING) and lost_for > c.loss_timeout_s and not on_deck \
                 and not final:
             self._go(State.RELOCALIZING, events, f"platform not seen for {c.loss_timeout_s:g} s")
-        if self.state == State.LANDING and not final and self._landing_error_too_large(x):
+        # The error rule's climb is the back-off's, which keeps the controller on: only one of them acts.
+        if self.state == State.LANDING and not final and not backing_off and self._landing_error_too_large(x):
             self._go(State.RELOCALIZING, events,
                      f"error {x.measured_error_m:.2f} m > {c.landing_error_max_m:g} m below {c.landing_error_below_m:g} m")
 
@@ -320,7 +338,8 @@ class Mission:
                 m.ready_to_land = False
                 self._go(State.TRACKING, events, "abort signal")
                 return self._out(-self.control.climb_mps, True, requests, events)
-            if m.contact_t is None and self._contact(x):
+            # Backing off, a touch is the deck's edge coming up under a UAV off its centre: not a landing.
+            if self._contact(x) and m.contact_t is None and not backing_off:
                 m.contact_t = x.t
                 events.append(Contact())
             if m.contact_t is None and m.low_range_since is not None and \
@@ -357,6 +376,8 @@ class Mission:
             # The rate waits for the horizontal error, in the final descent too (its deadline then climbs off:
             # a deck speeding up under the final 2 m/s ran the UAV over its edge onto the ground).
             vz = landing_vz(self.control, rng if rng is not None else math.inf, m.last_error_m)
+            if backing_off:
+                vz = -self.control.descent_backoff_mps
             # The rangefinder reads the deck, contact not yet confirmed: ride (a stop would brake against the
             # deck: on the real SITL the 0.3 s of zero velocity left a 12 degree lean request winding up).
             return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)
@@ -414,12 +435,23 @@ class Mission:
         v = x.v_platform_world
         return v is not None and math.hypot(v[0], v[1]) >= self.profile.land_detector_max_xy_mps
 
+    def _backs_off(self, x: MissionInputs) -> bool:
+        """In LANDING, before contact: whether the error holds the descent below the whole-deck height, where the
+        landing climbs instead (control.descent_backoff_mps)."""
+        return (self.control.descent_backoff_mps > 0.0 and self.m.contact_t is None and x.height_m is not None
+                and x.height_m < x.final_entry_m and descent_share(self.control, self.m.last_error_m) == 0.0)
+
     def _final_descent(self, x: MissionInputs, events: list[Event]) -> bool:
         """In LANDING: whether the final-descent rule applies now (entering it at the entry height); aborts it
-        (to RELOCALIZING) on evidence: no contact in time, or the rangefinder reading the ground."""
+        (to RELOCALIZING) on evidence: no contact in time, or the rangefinder reading the ground. Backing off, the
+        rule's loss exemption holds (the deck is clipped below the whole-deck height) and its deadline and ground
+        check are dropped: the climb is what they would ask for, and the descent commits again afterwards."""
         c, m = self.config, self.m
         if not c.final_descent or m.contact_t is not None:
             return m.contact_t is not None
+        if m.backing_off:
+            m.final_deadline = m.ground_since = None
+            return True
         if m.final_deadline is None:
             if x.height_m is None or x.height_m > x.final_entry_m:
                 return False
