@@ -47,6 +47,7 @@ from companion.flight_log import BackgroundRecorder, FlightLog, Recorder, Record
 from companion.mavlink.connection import LinkError, parse_connection
 from companion.mavlink.link import MavlinkLink, OperatorSignal
 from companion.mavlink.signing import Signing, SigningError, SigningState
+from companion.process_status import resident_mb
 
 log = logging.getLogger("companion")
 
@@ -114,6 +115,7 @@ class Service:
         self._requests: dict[type, asyncio.Task] = {}
         self._last_status_t = -math.inf
         self._alive_mono = time.monotonic()
+        self._health_mono = time.monotonic()
         self._last_seq: int | None = None
         self._flight_open = False
         self._streaming = False
@@ -221,6 +223,12 @@ class Service:
                 log.warning("camera: %s; retrying", exc)
                 await self._sleep(RECONNECT_DELAY_S)
 
+    def _log_health(self) -> None:
+        """One line for a long run's watcher (the soak over the wire counts its tasks): a count that grows is a
+        leak."""
+        log.info("health: %d asyncio tasks, RSS %.1f MB, %d frames, %d steps without a frame",
+                 len(asyncio.all_tasks()), resident_mb(), self.stats.frames, self.stats.steps_without_frame)
+
     async def _sleep(self, seconds: float) -> None:
         self._alive_mono = time.monotonic()       # waiting to reconnect is alive, for the watchdog
         try:
@@ -261,6 +269,7 @@ class Service:
         if link is not None:
             await asyncio.sleep(0.05)     # let the last messages leave
             link.close()
+            await link.wait_closed()
 
     # -- the control loop ---------------------------------------------------------------------------------
     async def _fly(self) -> bool:
@@ -286,6 +295,9 @@ class Service:
             decision = await loop.run_in_executor(self._vision, self.supervisor.step, inputs)
             self._alive_mono = time.monotonic()
             self.stats.step_wall_s.append(self._alive_mono - start)
+            if self._alive_mono - self._health_mono >= self.config.service.log.health_period_s:
+                self._health_mono = self._alive_mono
+                self._log_health()
             self._check_link(link)
             if fresh:
                 self.stats.frames += 1

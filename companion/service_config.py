@@ -55,9 +55,11 @@ class LogSettings:
     max_total_bytes: int = 500_000_000        # the oldest flights are deleted to stay under this
     record_max_bytes: int = 2_000_000_000     # `--record`: frames and telemetry, at most this much
     status_rate_hz: float = 5.0               # NAMED_VALUE_FLOAT of the tracking error to the ground station
+    health_period_s: float = 600.0            # a "health:" line (tasks, memory, frames) this often, wall clock
 
     def __post_init__(self) -> None:
-        for name in ("max_bytes_per_flight", "max_total_bytes", "record_max_bytes", "status_rate_hz"):
+        for name in ("max_bytes_per_flight", "max_total_bytes", "record_max_bytes", "status_rate_hz",
+                     "health_period_s"):
             require_positive(name, getattr(self, name))
         if self.max_total_bytes < self.max_bytes_per_flight:
             raise ValueError(f"max_total_bytes: {self.max_total_bytes} is below max_bytes_per_flight "

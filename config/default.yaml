@@ -58,6 +58,7 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
   descent_hold_error_m: 0.3     # slowed to a hold at 0.3 m: on the square path every corner ran the UAV off the deck
   descent_backoff_mps: 0.5      # (differs) at the hold below the whole-deck height, climb instead: random paths,
                                 # lockstep, 51 attempts, 47 -> 51 landed (docs/design-notes.md)
+  descent_backoff_above_m: 0.4  # (differs) begun only 0.4 m or more above the deck: lower, a climb comes too late
 mission:                        # section 3.1
   loss_timeout_s: 0.5
   landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,
@@ -107,3 +108,4 @@ service:                        # the flight service around the core (companion 
     max_bytes_per_flight: 50000000
     max_total_bytes: 500000000  # the oldest flights are deleted to stay under this
     record_max_bytes: 2000000000  # --record: frames and telemetry
+    health_period_s: 600.0      # a "health:" line this often: asyncio tasks, memory, frames (a count that grows leaks)

@@ -49,6 +49,7 @@ control:                        # section 3.3.1, eq. 7
   descent_full_error_m: .inf    # section 3.3.1: the descent rate does not depend on the error
   descent_hold_error_m: .inf
   descent_backoff_mps: 0.0      # no gate, so no back-off
+  descent_backoff_above_m: 0.4  # (unused without a back-off)
 mission:                        # section 3.1
   loss_timeout_s: 0.5           # no detection for 0.5 s -> re-localize
   landing_error_max_m: 0.25     # error above 0.25 m ...

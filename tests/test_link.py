@@ -287,6 +287,20 @@ def test_stream_requests_go_on_in_the_background_until_each_is_acknowledged(monk
     run(scenario())
 
 
+def test_after_close_waiting_ends_when_every_background_task_has_finished():
+    async def scenario():
+        async with udp_connected() as (autopilot, link):
+            link.keep_streams({"ATTITUDE": 50.0})                  # never acknowledged: retried until closed
+            await asyncio.sleep(0.01)
+            tasks = set(link._tasks)
+            assert tasks and not any(t.done() for t in tasks)
+            link.close()
+            await asyncio.wait_for(link.wait_closed(), WALL_S)
+            assert all(t.done() for t in tasks) and not link._tasks
+
+    run(scenario())
+
+
 def test_waiting_for_the_autopilots_clock_ends_with_its_first_timestamped_message_or_fails_clearly():
     async def scenario():
         async with udp_connected() as (autopilot, link):

@@ -151,8 +151,10 @@ def test_no_contact_while_backing_off_the_edge_of_the_deck_that_came_up_under_th
     gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3, descent_backoff_mps=0.5)
     m = Mission(MissionConfig(final_descent=True), gated, State.LANDING)
     m.m.last_seen_t = 0.0
+    m.step(inputs(0.0, height_m=0.5, range_m=0.5, measured_error_m=0.45, final_entry_m=0.9))
+    assert m.m.backing_off                                   # begun 0.5 m above the deck; its lag carries it on down
     edge = dict(height_m=0.05, range_m=0.05, final_entry_m=0.9, vz_uav_mps=0.0, on_deck_reading=True)
-    for t in (0.0, 0.2, 0.4, 0.6):                # low, still and on the deck by the altitude: all but centred
+    for t in (0.1, 0.2, 0.4, 0.6):                # low, still and on the deck by the altitude: all but centred
         out = m.step(inputs(t, measured_error_m=0.45, **edge))
         assert out.vz_mps == -0.5 and not any(isinstance(e, Contact) for e in out.events)
     assert m.m.contact_t is None
@@ -160,9 +162,24 @@ def test_no_contact_while_backing_off_the_edge_of_the_deck_that_came_up_under_th
     assert m.m.contact_t is not None
 
 
+def test_no_back_off_begins_just_above_the_deck_where_the_error_cannot_be_measured_and_a_climb_comes_too_late():
+    gated = ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3, descent_backoff_mps=0.5,
+                          descent_backoff_above_m=0.4)
+    m = Mission(MissionConfig(final_descent=True, landing_error_max_m=0.35), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    out = m.step(inputs(0.0, height_m=0.2, range_m=0.2, measured_error_m=0.3, final_entry_m=0.9))
+    assert out.vz_mps == 0.0 and not m.m.backing_off                  # the gate's hold, as without a back-off
+    low = dict(height_m=0.05, range_m=0.05, final_entry_m=0.9, vz_uav_mps=0.0, on_deck_reading=True)
+    for t in (0.1, 0.2, 0.3, 0.45):
+        m.step(inputs(t, measured_error_m=0.3, **low))
+    assert m.m.contact_t is not None                                  # and the touch is a contact
+
+
 def test_a_negative_back_off_rate_is_refused():
     with pytest.raises(ValueError, match="descent_backoff_mps"):
         ControlConfig(descent_backoff_mps=-0.5)
+    with pytest.raises(ValueError, match="descent_backoff_above_m"):
+        ControlConfig(descent_backoff_above_m=math.nan)
 
 
 def test_a_persistence_time_ignores_single_frame_error_spikes_close_to_the_deck():

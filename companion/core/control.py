@@ -55,13 +55,20 @@ class ControlConfig:
     # Below the height where the whole deck fits in the view, holding at descent_hold_error_m is blind: the deck
     # is clipped, its estimate goes stale and the error grows on into an abort. There the landing climbs at this
     # rate instead, with the controller on, until the error is back under the hold or the whole deck is in view
-    # (then it holds). 0: hold (not the paper's, which has no gate).
+    # (then it holds). 0: hold (not the paper's, which has no gate). It starts only above descent_backoff_above_m
+    # over the deck: lower, the vehicle's lag carries it onto the deck anyway (lockstep: a back-off begun 0.39 m
+    # above still met the deck) and the camera sees too little of the deck to measure the error (ArduCopter
+    # SITL, ship at 4 m/s: 0.30 m measured 0.20 m above the deck, 0.04 m true, and the climb took it off).
     descent_backoff_mps: float = 0.0
+    descent_backoff_above_m: float = 0.4
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.descent_backoff_mps < math.inf:
             raise ValueError(f"control.descent_backoff_mps: must be a rate >= 0 (0: hold), "
                              f"got {self.descent_backoff_mps!r}")
+        if not 0.0 <= self.descent_backoff_above_m < math.inf:
+            raise ValueError(f"control.descent_backoff_above_m: must be a height >= 0, "
+                             f"got {self.descent_backoff_above_m!r}")
         if not 0.0 < self.descent_full_error_m <= self.descent_hold_error_m:
             raise ValueError(f"control.descent_full_error_m, descent_hold_error_m: need 0 < full <= hold "
                              f"(.inf: off), got {self.descent_full_error_m!r}, {self.descent_hold_error_m!r}")

@@ -437,9 +437,13 @@ class Mission:
 
     def _backs_off(self, x: MissionInputs) -> bool:
         """In LANDING, before contact: whether the error holds the descent below the whole-deck height, where the
-        landing climbs instead (control.descent_backoff_mps)."""
-        return (self.control.descent_backoff_mps > 0.0 and self.m.contact_t is None and x.height_m is not None
-                and x.height_m < x.final_entry_m and descent_share(self.control, self.m.last_error_m) == 0.0)
+        landing climbs instead (control.descent_backoff_mps); it starts only above descent_backoff_above_m."""
+        k = self.control
+        if k.descent_backoff_mps == 0.0 or self.m.contact_t is not None or x.height_m is None:
+            return False
+        if not self.m.backing_off and x.height_m < k.descent_backoff_above_m:
+            return False
+        return x.height_m < x.final_entry_m and descent_share(k, self.m.last_error_m) == 0.0
 
     def _final_descent(self, x: MissionInputs, events: list[Event]) -> bool:
         """In LANDING: whether the final-descent rule applies now (entering it at the entry height); aborts it

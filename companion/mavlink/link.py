@@ -352,6 +352,12 @@ class MavlinkLink:
             self._conn.close()
             self._conn = None
 
+    async def wait_closed(self) -> None:
+        """After close(): until every task it cancelled has finished (a loop closed before that warns
+        "Task was destroyed but it is pending" for each)."""
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+
     @property
     def connected(self) -> bool:
         return self.target is not None and self._closed_reason is None

@@ -28,6 +28,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from companion.process_status import resident_mb
 from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs
 from sitl_mock.lab.harness import LockstepFlight
 from sitl_mock.lab.scenarios import campaign_base
@@ -53,18 +54,6 @@ class Sample:
     process: int                    # 0 for the first process, 1 after the first resume, ...
 
 
-def rss_mb() -> float:
-    """This process's resident set (VmRSS), MB; nan where /proc is not there."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
 def new_flight(s: SoakSettings) -> LockstepFlight:
     job = campaign_jobs(CampaignSettings(scenario="lifelong", cycles=s.cycles, seed=s.seed, controller=s.controller),
                         campaign_base(None))[0]
@@ -74,20 +63,14 @@ def new_flight(s: SoakSettings) -> LockstepFlight:
 def run_soak(state: Path, s: SoakSettings, stop_after_checkpoints: int | None = None) -> LockstepFlight:
     """Fly (or go on flying) the soak in state; returns the flight, finished unless stop_after_checkpoints
     checkpoints were written first (for the tests: an interruption)."""
-    state.mkdir(parents=True, exist_ok=True)
-    settings_file, flight_file, samples_file = state / "settings.json", state / "flight.pickle", state / "samples.jsonl"
-    if settings_file.exists():
-        saved = SoakSettings(**json.loads(settings_file.read_text()))
-        if saved != s:
-            raise SystemExit(f"soak: {state} holds a soak of other settings ({saved}); use another --state")
-    else:
-        settings_file.write_text(json.dumps(asdict(s)))
+    claim_state(state, s, "soak")
+    flight_file, samples_file = state / "flight.pickle", state / "samples.jsonl"
     if flight_file.exists():
         with open(flight_file, "rb") as f:
             flight = pickle.load(f)
     else:
         flight = new_flight(s)
-    process = len({json.loads(line)["process"] for line in _lines(samples_file)})
+    process = len({json.loads(line)["process"] for line in jsonl_lines(samples_file)})
     wall0 = time.monotonic()
     written = 0
     next_checkpoint = flight.world.t + s.checkpoint_s
@@ -96,7 +79,7 @@ def run_soak(state: Path, s: SoakSettings, stop_after_checkpoints: int | None = 
         if flight.world.t >= next_checkpoint or flight.finished:
             _checkpoint(flight, flight_file)
             results = flight.judge.results
-            sample = Sample(flight.world.t, time.monotonic() - wall0, rss_mb(), len(results),
+            sample = Sample(flight.world.t, time.monotonic() - wall0, resident_mb(), len(results),
                             sum(a.success for a in results), process)
             with open(samples_file, "a") as f:
                 f.write(json.dumps(asdict(sample)) + "\n")
@@ -105,6 +88,19 @@ def run_soak(state: Path, s: SoakSettings, stop_after_checkpoints: int | None = 
             if stop_after_checkpoints is not None and written >= stop_after_checkpoints and not flight.finished:
                 return flight
     return flight
+
+
+def claim_state(state: Path, settings, name: str) -> None:
+    """Make the soak's folder, or check that the soak in it has these settings (a dataclass); SystemExit if
+    not: a resumed soak must be the same soak."""
+    state.mkdir(parents=True, exist_ok=True)
+    settings_file = state / "settings.json"
+    if settings_file.exists():
+        saved = type(settings)(**json.loads(settings_file.read_text()))
+        if saved != settings:
+            raise SystemExit(f"{name}: {state} holds a soak of other settings ({saved}); use another --state")
+    else:
+        settings_file.write_text(json.dumps(asdict(settings)))
 
 
 def _checkpoint(flight: LockstepFlight, path: Path) -> None:
@@ -116,12 +112,12 @@ def _checkpoint(flight: LockstepFlight, path: Path) -> None:
     os.replace(partial, path)
 
 
-def _lines(path: Path) -> list[str]:
+def jsonl_lines(path: Path) -> list[str]:
     return [line for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
 def report(state: Path, flight: LockstepFlight) -> str:
-    samples = [Sample(**json.loads(line)) for line in _lines(state / "samples.jsonl")]
+    samples = [Sample(**json.loads(line)) for line in jsonl_lines(state / "samples.jsonl")]
     result = flight.result()
     attempts = result.attempts
     landed = sum(a.success for a in attempts)
@@ -130,16 +126,21 @@ def report(state: Path, flight: LockstepFlight) -> str:
             f"{result.crashes} crashes, {result.relocalizations} re-localizations; {flight.world.t:.0f} s simulated, "
             f"{len({x.process for x in samples})} process(es)"]
     for process in sorted({x.process for x in samples}):
-        mine = [x for x in samples if x.process == process]
-        settled = [x for x in mine if x.wall_s >= SETTLED_WALL_S]
-        if not settled:
-            rows.append(f"  process {process}: {mine[-1].wall_s:.0f} s of wall time, RSS {mine[-1].rss_mb:.1f} MB "
-                        f"(under {SETTLED_WALL_S:g} s: no growth counted)")
-            continue
-        first, peak = settled[0], max(x.rss_mb for x in settled)
-        rows.append(f"  process {process}: RSS {first.rss_mb:.1f} MB at {first.wall_s:.0f} s of wall time, largest "
-                    f"since {peak:.1f} MB (growth {peak - first.rss_mb:+.1f} MB over {settled[-1].wall_s - first.wall_s:.0f} s)")
+        mine = [(x.wall_s, x.rss_mb) for x in samples if x.process == process]
+        rows.append(f"  process {process}: {rss_growth(mine)}")
     return "\n".join(rows)
+
+
+def rss_growth(samples: list[tuple[float, float]]) -> str:
+    """One process's (wall seconds since it started, RSS MB) samples, told: the RSS at the first sample after
+    SETTLED_WALL_S against the largest since."""
+    settled = [x for x in samples if x[0] >= SETTLED_WALL_S]
+    if not settled:
+        wall, rss = samples[-1]
+        return f"{wall:.0f} s of wall time, RSS {rss:.1f} MB (under {SETTLED_WALL_S:g} s: no growth counted)"
+    (wall, first), peak = settled[0], max(rss for _, rss in settled)
+    return (f"RSS {first:.1f} MB at {wall:.0f} s of wall time, largest since {peak:.1f} MB "
+            f"(growth {peak - first:+.1f} MB over {settled[-1][0] - wall:.0f} s)")
 
 
 def main(argv: list[str] | None = None) -> int:
