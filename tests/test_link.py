@@ -408,7 +408,10 @@ def test_ekf_health_needs_position_flags_and_variances_below_the_failsafe(flags,
     assert EkfStatus(0.0, flags, variance).healthy is healthy
 
 
-def test_autopilot_time_tracks_sim_time_at_ten_times_real_time(mock):
+@pytest.mark.parametrize("speedup", [1.0, SPEEDUP])
+def test_autopilot_time_tracks_sim_time_at_real_time_and_sped_up(speedup):
+    mock = Runner(STILL_DECK, speedup=speedup, endpoints=["tcpin:127.0.0.1:0"], frame_port=None).start()
+
     async def scenario():
         link = await streaming(mock)
         try:
@@ -417,15 +420,20 @@ def test_autopilot_time_tracks_sim_time_at_ten_times_real_time(mock):
             for _ in range(100):
                 errors_ms.append((link.autopilot_time() - mock.world.t) * 1000.0)
                 await asyncio.sleep(0.003)
-            assert link.timeline.rate == pytest.approx(SPEEDUP, rel=0.05)
-            # The sim's clock is stepped (8.3 ms) and its thread is paced by the wall clock on a busy
-            # machine, so single readings jitter; the typical one must be well inside 50 ms.
-            assert abs(statistics.median(errors_ms)) < 20.0
-            assert statistics.quantiles(map(abs, errors_ms), n=10)[-1] < 50.0
+            assert link.timeline.rate == pytest.approx(speedup, rel=0.05)
+            # The estimate rides on the messages' arrival, whose jitter is wall clock: on a loaded 2-core
+            # machine (load 6) it reached 2.3 ms, 23 ms of simulated time at 10x. The bounds are wall clock:
+            # the typical reading well inside 20 ms (a frame's 60 Hz period is 17 ms), nine in ten inside 50.
+            wall_ms = [abs(e) / speedup for e in errors_ms]
+            assert statistics.median(wall_ms) < 20.0
+            assert statistics.quantiles(wall_ms, n=10)[-1] < 50.0
         finally:
             link.close()
 
-    run(scenario())
+    try:
+        run(scenario())
+    finally:
+        mock.stop()
 
 
 def test_telemetry_at_pairs_the_attitude_nearest_the_frame_time(mock):
