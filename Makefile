@@ -17,7 +17,7 @@ demo: $(STAMP)
 	$(BIN)/sitl-mock demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --numprocesses auto --maxprocesses 4
 
 bench: $(STAMP)
 	$(BIN)/python -m sitl_mock.lab.bench

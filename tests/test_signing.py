@@ -45,12 +45,15 @@ def test_a_key_file_holds_32_raw_bytes_or_64_hex_digits(tmp_path, key_file):
     assert load_key(hex_file) == raw
 
 
+A_KEY = bytes(range(1, 33))                         # fixed, so that every test worker collects the same ids
+
+
 @pytest.mark.parametrize("content, mode, message", [
     (None, 0o600, "no such file"),
-    (os.urandom(31), 0o600, "31 bytes; expected 32 raw bytes or 64 hex digits"),
+    (A_KEY[:31], 0o600, "31 bytes; expected 32 raw bytes or 64 hex digits"),
     (b"z" * 64, 0o600, "expected 32 raw bytes"),
-    (os.urandom(32), 0o644, "mode 644 lets other users read"),
-    (os.urandom(32), 0o660, "mode 660 lets other users read or change it"),
+    (A_KEY, 0o644, "mode 644 lets other users read"),
+    (A_KEY, 0o660, "mode 660 lets other users read or change it"),
     (bytes(32), 0o600, "all zeros"),
 ])
 def test_a_key_file_that_cannot_be_used_is_one_clear_error(tmp_path, content, mode, message):
