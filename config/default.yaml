@@ -61,6 +61,8 @@ control:                        # section 3.3.1, eq. 7: the paper's law and gain
   descent_backoff_above_m: 0.4  # (differs) begun only 0.4 m or more above the deck: lower, a climb comes too late
 mission:                        # section 3.1
   loss_timeout_s: 0.5
+  relocalize_follow_s: 3.0        # (differs) re-localizing, fly on at the deck's estimate for 3 s: a UAV that
+                                  # stops loses a deck at 4 m/s out of its view in a second
   landing_error_max_m: 0.35       # (differs) abort below 0.7 m if off by more than this: the paper's 0.25 m,
                                   # checked against this project's unbiased measurement, aborts landings that end
                                   # well inside the deck (measured: docs/design-notes.md); 0.35 m keeps 0.15 m to

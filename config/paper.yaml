@@ -52,6 +52,7 @@ control:                        # section 3.3.1, eq. 7
   descent_backoff_above_m: 0.4  # (unused without a back-off)
 mission:                        # section 3.1
   loss_timeout_s: 0.5           # no detection for 0.5 s -> re-localize
+  relocalize_follow_s: 0.0      # re-localizing, the UAV climbs where it is
   landing_error_max_m: 0.25     # error above 0.25 m ...
   landing_error_below_m: 0.7    # ... while the sonar reads below 0.7 m -> re-localize
   landing_error_persist_s: 0.0  # at once, in the frame that shows it

@@ -22,6 +22,7 @@ from sitl_mock.sim.camera import CameraConfig
 from sitl_mock.sim.camera_feed import CameraFeed
 from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs, summarize
 from sitl_mock.lab.harness import LockstepFlight, TelemetryLink, run_flight, truth_sample
+from sitl_mock.lab.scenarios import campaign_base
 from sitl_mock.sim.platform import PlatformConfig
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import UgvConfig
@@ -172,6 +173,34 @@ def test_losing_the_platform_while_landing_relocalizes_and_lands_on_the_next_att
     assert result.relocalizations == 1
     assert not result.attempts[0].success and result.attempts[0].surface is None
     assert result.attempts[1].success and result.attempts[1].touchdown_error_m < TOUCHDOWN_ERROR_MAX_M
+
+
+@pytest.mark.parametrize("follow_s", [3.0, 0.0])
+def test_a_deck_lost_at_4_mps_is_found_again_by_following_its_estimate(follow_s):
+    # The camera goes dark for 2.5 s while tracking a deck on a line at 4 m/s (ArduCopter's speed limits).
+    # Following the estimate, the UAV is over the deck when the frames come back and lands; stopping where
+    # it was lost (the paper's re-localization, follow 0), it finds the deck 10 m ahead and loses it again.
+    (job,) = campaign_jobs(CampaignSettings("lifelong", controller="default", cycles=1, seed=1, path="linear", vx=4.0,
+                                            speed_limits="arducopter"), campaign_base(None))
+    config = dataclasses.replace(job.config, mission=dataclasses.replace(job.config.mission, relocalize_follow_s=follow_s))
+    flight = LockstepFlight(job.scenario, config, job.cycles, job.seed, max_sim_s=60.0)
+    flight.feed = blackout = _Blackout(flight.feed)
+    dark_until = None
+    while not flight.finished:
+        flight.step()
+        if dark_until is None and flight.state == State.TRACKING and flight.world.t > 7.5:
+            blackout.dark, dark_until = True, flight.world.t + 2.5
+        if dark_until is not None and flight.world.t >= dark_until:
+            blackout.dark = False
+    flight.close()
+    result = flight.result()
+    assert dark_until is not None
+    if follow_s:
+        assert result.relocalizations == 1
+        assert_landed_on_deck(result)
+        assert result.attempts[0].touchdown_error_m < TOUCHDOWN_ERROR_MAX_M
+    else:
+        assert result.relocalizations >= 2 and not any(a.success for a in result.attempts)
 
 
 def test_errors_on_a_standing_deck_are_the_ground_truth_offsets(default_config):

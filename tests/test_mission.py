@@ -201,6 +201,30 @@ def test_relocalizing_returns_to_tracking_when_seen_and_lands_only_after_reachin
     assert m.step(inputs(1.3, signals={Signal.LAND}, height_m=4.0)).state == State.LANDING
 
 
+def test_relocalizing_follows_the_decks_estimate_for_the_follow_time_then_climbs_where_it_is():
+    m = mission(State.TRACKING, relocalize_follow_s=3.0)
+    assert m.step(inputs(0.6, seen=False)).state == State.RELOCALIZING     # last seen at 0
+    for t in (0.7, 2.0, 3.0):
+        out = m.step(inputs(t, seen=False, height_m=4.0 + t))
+        assert out.state == State.RELOCALIZING and out.horizontal and out.vz_mps == -1.0
+    out = m.step(inputs(3.1, seen=False, height_m=7.1))
+    assert not out.horizontal and out.vz_mps == -1.0                     # the estimate is too old now
+    assert not mission(State.RELOCALIZING, relocalize_follow_s=3.0).step(
+        inputs(1.0, seen=False, v_platform_world=None)).horizontal       # nothing to follow without an estimate
+
+
+def test_relocalizing_stops_following_at_the_ceiling():
+    m = mission(State.RELOCALIZING, relocalize_follow_s=30.0, relocalize_ceiling_m=8.0)
+    out = m.step(inputs(1.0, seen=False, height_m=8.1))
+    assert out.lost and out.vz_mps == 0.0 and not out.horizontal
+
+
+@pytest.mark.parametrize("value", [-1.0, math.inf, math.nan])
+def test_a_follow_time_that_is_not_zero_or_more_seconds_is_refused(value):
+    with pytest.raises(ValueError, match="relocalize_follow_s"):
+        MissionConfig(relocalize_follow_s=value)
+
+
 def test_relocalization_ceiling_holds_and_reports_lost():
     m = mission(State.RELOCALIZING, relocalize_ceiling_m=8.0)
     out = m.step(inputs(1.0, seen=False, height_m=8.1))

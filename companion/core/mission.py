@@ -89,6 +89,8 @@ class MissionConfig:
     landing_error_persist_s: float = 0.0   # ... for at least this long (0: one frame, as the paper)
     tracking_height_tol_m: float = 0.15    # "nominal height reached"
     relocalize_ceiling_m: float = 10.0     # stop climbing here, hold and report the platform lost
+    relocalize_follow_s: float = 0.0       # re-localizing, keep flying at the deck's estimate this long after it
+                                           # was last seen (0: stop where the deck was lost, as the paper)
     takeoff_altitude_m: float = 4.0        # NAV_TAKEOFF altitude above home (the deck)
     airborne_height_m: float = 0.3         # velocity control takes over from NAV_TAKEOFF above this
     touchdown_range_m: float = 0.15        # a reading at or below this (or the sensor's minimum) means "on the deck":
@@ -110,6 +112,8 @@ class MissionConfig:
     def __post_init__(self) -> None:
         if not 0.0 < self.touchdown_confirm_s < math.inf:
             raise ValueError(f"mission.touchdown_confirm_s: must be a positive number, got {self.touchdown_confirm_s!r}")
+        if not 0.0 <= self.relocalize_follow_s < math.inf:
+            raise ValueError(f"mission.relocalize_follow_s: must be 0 or more seconds, got {self.relocalize_follow_s!r}")
 
 
 @dataclass(frozen=True)
@@ -316,7 +320,11 @@ class Mission:
                 if ceiling and not m.lost:
                     m.lost = True
                     events.append(PlatformLost())
-                return self._out(0.0 if m.lost else -self.control.climb_mps, False, requests, events)
+                # A deck lost at speed runs out of the view of a UAV that stops: the climb follows its estimate
+                # for a while (dead reckoning), which keeps it below the camera for a short loss.
+                follow = (not m.lost and m.last_seen_t is not None and x.v_platform_world is not None
+                          and x.t - m.last_seen_t <= c.relocalize_follow_s)
+                return self._out(0.0 if m.lost else -self.control.climb_mps, follow, requests, events)
 
         if self.state == State.TRACKING:
             if at_height:

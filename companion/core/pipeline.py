@@ -172,7 +172,7 @@ class Pipeline:
         ))
 
         error = self._target_error(estimate, tel) if out.horizontal else None
-        if out.state in (State.RELOCALIZING, State.LANDED) or out.vz_mps is None:
+        if (out.state == State.RELOCALIZING and not out.horizontal) or out.state == State.LANDED or out.vz_mps is None:
             self.controller.reset()
         v_level = None
         if out.vz_mps is not None:
