@@ -237,6 +237,11 @@ class Mission:
         self.m.final_deadline = self.m.ground_since = None
         self.m.contact_t = None
 
+    @property
+    def in_contact(self) -> bool:
+        """LANDING, on the deck since a contact, waiting for the autopilot's ON_GROUND."""
+        return self.state == State.LANDING and self.m.contact_t is not None
+
     def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
         last = self.m.last_request.get(type(request))
         if last is not None and t - last < self.config.request_retry_s:

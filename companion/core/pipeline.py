@@ -200,12 +200,16 @@ class Pipeline:
                        measurement, estimate, error, height)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
-        """On the deck (landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the camera sees only red, but
-        the UAV moves with the deck: its own position, at the offset it touched down with, is the deck's. So the
-        estimate keeps the deck's velocity for the takeoff, instead of going stale on the deck and starting again
-        from rest at the first sighting in the climb (4 m/s line: the deck left the view and was lost)."""
+        """On the deck (from the contact, landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the
+        camera sees only red, but the UAV moves with the deck: its own position, at the offset it touched down with,
+        is the deck's. So the estimate keeps the deck's velocity for the takeoff, instead of going stale on the deck
+        and starting again from rest at the first sighting in the climb (4 m/s line: the deck left the view and was
+        lost). From the contact, not the ON_GROUND 2-7 s later: extrapolated along a straight line that long, the
+        estimate of a deck on a 1.5 m/s, 0.15 rad/s circle was 1.5 m off when the ride began, its measurements
+        were gated out in the climb, and it restarted from rest (the deck left the view for 36 s)."""
         c = self.config
-        on_deck = self.state == State.LANDED or (self.state == State.TAKING_OFF and tel.landed_state == LANDED_ON_GROUND)
+        on_deck = (self.state == State.LANDED or self.mission.in_contact
+                   or (self.state == State.TAKING_OFF and tel.landed_state == LANDED_ON_GROUND))
         if not (on_deck and c.prediction.enabled and c.prediction.ride_deck and tel.p_local is not None):
             self._deck_offset = None
             return
