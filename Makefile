@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/sitl-mock demo
 
+# On every core (pytest-xdist; the real-SITL tests take turns: tests/conftest.py).
 test: $(STAMP)
 	$(BIN)/python -m pytest --numprocesses auto --maxprocesses 4
 

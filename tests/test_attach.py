@@ -18,7 +18,6 @@ from pathlib import Path
 
 import pytest
 
-from tests.ardupilot_binary import sitl_or_skip
 from sitl_mock.wire.attach import (
     EARTH_RADIUS_M, MAV_LANDED_STATE_ON_GROUND, Attach, DeckState, GeoOrigin, SitlClock, TouchdownJudge,
     TruthTracker, VehiclePose, latlon_to_ne, ne_to_latlon, summary_line)
@@ -247,8 +246,8 @@ class _Companion:
         self.conn.close()
 
 
-def test_attach_against_real_sitl(tmp_path):
-    binary, copter = sitl_or_skip()
+def test_attach_against_real_sitl(tmp_path, arducopter_sitl):
+    binary, copter = arducopter_sitl
     from sitl_mock.wire.frame_stream import FrameClient
     shutil.copy(copter, tmp_path / "copter.parm")
     for name in ("rangefinder.parm", "ship.parm"):
@@ -264,15 +263,19 @@ def test_attach_against_real_sitl(tmp_path):
         deadline = time.monotonic() + 30.0
         while client is None:
             try:
-                client = FrameClient(host, port, timeout=10.0)
+                # The first frame waits for the SITL's first position and its EKF origin: 8-10 s after boot, more
+                # on a loaded machine (a 10 s timeout here failed when this test ran after the SITL demo's).
+                client = FrameClient(host, port, timeout=60.0)
             except OSError:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.2)
         offsets, decks, seqs = [], [], []
-        t_end = time.monotonic() + 15.0
+        first = client.read()
+        t_end = time.monotonic() + 15.0                  # 15 s of frames from the first one
         while time.monotonic() < t_end:
-            seq, t_frame, img = client.read()
+            seq, t_frame, img = first if first is not None else client.read()
+            first = None
             mono = time.monotonic()
             assert img.shape == (480, 640, 3)
             seqs.append(seq)
