@@ -83,7 +83,7 @@ class Score:
     detected: int
     p50_px: float
     p95_px: float
-    p95_m: float                                  # deck position error through the companion's geometry
+    p95_m: float = math.nan                       # deck position error through the companion's geometry
 
     @property
     def rate(self) -> float:

@@ -31,6 +31,7 @@ import numpy as np
 
 from companion.core.detection import DetectionConfig, PlatformDetector
 from companion.core.geometry import CameraModel, Geometry
+from sitl_mock.lab.detection_matrix import Score
 
 WIDTH, HEIGHT, HFOV_DEG = 640, 480, 100.0
 DECK_M = 1.0
@@ -276,19 +277,6 @@ def _sensor(radiance: np.ndarray, cell: Cell, rng: np.random.Generator) -> np.nd
                                               cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
     return bgr
-
-
-@dataclass(frozen=True)
-class Score:
-    cell: Cell
-    frames: int
-    detected: int
-    p50_px: float
-    p95_px: float
-
-    @property
-    def rate(self) -> float:
-        return self.detected / self.frames
 
 
 def score(cell: Cell, n: int = 20, seed: int = 0, detection: DetectionConfig | None = None) -> Score:
