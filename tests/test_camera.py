@@ -369,3 +369,31 @@ def test_a_strip_distractor_is_aspect_times_as_wide_across_its_heading():
 def test_unknown_texture_is_rejected():
     with pytest.raises(ValueError):
         CameraConfig(ground_texture="lava")
+
+
+@pytest.mark.parametrize("height_m", [3.0, 6.0])
+def test_the_ground_near_the_deck_is_bilinear_and_only_the_background_nearest(height_m):
+    """nearest_background changes the ground's pixels only away from the deck: every pixel within
+    detail_margin_px of the deck's box (and the box itself) is the same as in an all-bilinear frame."""
+    pose = PlatformPose(north=0.3, east=0.2, yaw=0.3)
+    fast = DownwardCamera(CameraConfig(noise_std=0.0), seed=3)
+    full = DownwardCamera(CameraConfig(noise_std=0.0, nearest_background=False), seed=3)
+    view = ([0.0, 0.1, -height_m], 0.05, -0.04, 0.4)
+    diff = np.abs(fast.render(*view, pose).astype(int) - full.render(*view, pose).astype(int)).max(axis=2)
+    # The box's image: its top and feet projected independently of the renderer.
+    box = np.vstack((pose.corners_world(1.0), pose.corners_world(1.0) * [1.0, 1.0, 0.0]))
+    uv = np.array([expected_pixel(p, *view) for p in box])
+    m = CameraConfig().detail_margin_px
+    near = np.zeros(diff.shape, bool)
+    near[max(int(uv[:, 1].min()) - m, 0):int(uv[:, 1].max()) + m, max(int(uv[:, 0].min()) - m, 0):int(uv[:, 0].max()) + m] = True
+    assert diff[near].max() == 0
+    assert (diff[~near] > 0).mean() > 0.5          # the background is sampled otherwise
+
+
+def test_constant_frames_are_not_written_into_by_later_frames(noisy_cam):
+    """The in-box frame is copied from a cached one; the sensor's noise must not accumulate in the cache."""
+    inside = ([0.0, 0.0, -0.3], 0.0, 0.0, 0.0)
+    first = noisy_cam.render(*inside, PlatformPose(0.0, 0.0, 0.0)).astype(float)
+    for _ in range(20):
+        last = noisy_cam.render(*inside, PlatformPose(0.0, 0.0, 0.0)).astype(float)
+    assert abs(last.mean() - first.mean()) < 0.5

@@ -6,9 +6,14 @@ speed work). The means catch anything moved or recoloured (the deck, its sides, 
 panel, a distractor, the sky, the ground's texture), the deviations any change of sharpness (the mip
 level, the blur, the noise). Regenerate only for a change meant to alter the image, and say so:
 `python tests/test_camera_reference.py` writes the file from the renderer on the path.
+
+The reference is of the all-bilinear ground (`nearest_background: false`). The default samples the ground
+away from the deck nearest-neighbour: its block means stay within 2 levels of the reference and its
+deviations within 3 (pixels near the deck are the same: tests/test_camera.py).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -42,9 +47,10 @@ POSES = (
 )
 
 
-def reference_frames():
+def reference_frames(nearest_background: bool = False):
     """(name, frame) for every camera and pose, the cameras seeded alike and fed the poses in order."""
     for name, (camera_config, platform) in CAMERAS.items():
+        camera_config = dataclasses.replace(camera_config, nearest_background=nearest_background)
         camera = DownwardCamera(camera_config, platform, seed=7)
         for i, ((dn, de, dd), roll, pitch, yaw) in enumerate(POSES):
             p_world_body = [DECK.north + dn, DECK.east + de, -DECK.height_m + dd]
@@ -66,6 +72,17 @@ def test_frames_match_the_reference_block_by_block():
         # 1 level: rounding of the block statistics (an exact renderer gives 0 everywhere).
         assert np.abs(got - want).max() <= 1, name
     assert sorted(names) == sorted(reference.files)
+
+
+def test_a_nearest_sampled_background_keeps_the_ground_s_look():
+    reference = np.load(REFERENCE)
+    for name, frame in reference_frames(nearest_background=True):
+        if name.startswith("lens"):
+            # The lens's corners replicate the pinhole image's border pixels, which differ in value.
+            continue
+        got, want = block_stats(frame).astype(int), reference[name].astype(int)
+        assert np.abs(got[0] - want[0]).max() <= 2, name
+        assert np.abs(got[1] - want[1]).max() <= 3, name
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ _CLIP_MARGIN_PX = 2.0  # keep polygons a little beyond the image so AA edges sta
 _SUBPIXEL_SHIFT = 4  # polygon vertices are passed to OpenCV in 1/16 px
 _AA_FILL_GROWTH_PX = 0.65  # measured outward bias of cv2.fillConvexPoly(LINE_AA) edges
 _MIP_LEVELS = 4
+_DETAIL_MAX_SHARE = 0.4  # bilinear boxes covering more of the frame than this: the whole frame is (measured)
 _NOISE_BANK_SIZE = 4
 _NOISE_PAD_PX = 32  # bank images are larger than a frame; each frame uses a random crop
 _TEXTURE_STREAM, _NOISE_STREAM, _FRAME_STREAM = range(3)  # independent RNG streams per seed
@@ -93,6 +94,12 @@ class CameraConfig:
     white_balance_bgr: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel gains of the scene
     distortion: tuple[float, ...] = ()  # OpenCV's k1, k2, p1, p2[, k3]: the lens; empty is a pinhole
     jpeg_quality: int = 0  # 1..100: each frame JPEG-coded (4:2:0 chroma) as a camera streams it; 0: raw
+    # The ground is sampled bilinearly within detail_margin_px of the deck's box and of the distractor, where
+    # their edges blend into it and a detector looks, and nearest-neighbour elsewhere (half the cost of the
+    # frame's largest step; the mip level keeps a texel near a pixel, so it is no blurrier, only blockier).
+    # False: bilinear everywhere.
+    nearest_background: bool = True
+    detail_margin_px: int = 24
 
     def __post_init__(self) -> None:
         if self.ground_texture not in GROUND_TEXTURES:
@@ -101,6 +108,8 @@ class CameraConfig:
             raise ValueError(f"jpeg_quality must be 0 (raw) or 1..100, got {self.jpeg_quality}")
         if self.distortion and len(self.distortion) not in (4, 5):
             raise ValueError(f"distortion must be k1, k2, p1, p2[, k3], got {self.distortion}")
+        if self.detail_margin_px < 0:
+            raise ValueError(f"detail_margin_px must be >= 0, got {self.detail_margin_px}")
         if self.texture_size_px <= 0 or self.texture_size_px % 512:
             # The noise octaves use cells of up to 512 px and must tile exactly.
             raise ValueError("texture_size_px must be a positive multiple of 512")
@@ -308,6 +317,8 @@ class DownwardCamera:
         w, h, m = config.width, config.height, _CLIP_MARGIN_PX
         self._corner_pixels = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
         self._margin_rect = np.array([[-m, -m], [w - 1 + m, -m], [w - 1 + m, h - 1 + m], [-m, h - 1 + m]])
+        self._black = np.zeros((h, w, 3), np.uint8)   # constant frames, copied (a numpy fill would cost 2 ms)
+        self._interior = np.full((h, w, 3), _shade(platform.color_bgr, _INTERIOR_SHADE), np.uint8)
 
     @property
     def ground_texture_bgr(self) -> np.ndarray:
@@ -372,17 +383,51 @@ class DownwardCamera:
             p_world_cam[0], p_world_cam[1], self.platform.size_m
         )
         if cam_z > -_MIN_CLEARANCE_M:
-            frame[:] = 0  # in (or under) the ground
+            np.copyto(frame, self._black)  # in (or under) the ground
         elif inside_box:
-            frame[:] = _shade(self.platform.color_bgr, _INTERIOR_SHADE)
+            np.copyto(frame, self._interior)
         else:
-            self._draw_ground(frame, p_world_cam, R_world_cam)
+            top = platform_pose.corners_world(self.platform.size_m)
+            outer = (platform_pose.corners_world(self.platform.size_m + 2.0 * self.platform.border_m)
+                     if self.platform.border_m > 0.0 else top)
+            self._draw_ground(frame, p_world_cam, R_world_cam, self._detail_boxes(outer, p_world_cam, R_world_cam))
             if c.distractor is not None:
                 self._fill_world_polygon(frame, self._distractor_world, c.distractor.color_bgr, p_world_cam, R_world_cam)
-            self._draw_box(frame, p_world_cam, R_world_cam, platform_pose)
+            self._draw_box(frame, p_world_cam, R_world_cam, platform_pose, top, outer)
         return self._apply_sensor(frame)
 
-    def _draw_ground(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> None:
+    def _detail_boxes(self, deck_outer: np.ndarray, p_world_cam: np.ndarray,
+                      R_world_cam: np.ndarray) -> list[tuple[int, int, int, int]] | None:
+        """Image boxes (u0, v0, u1, v1) where the ground is sampled bilinearly: around the deck's box (its outer
+        top corners and their feet on the ground) and the distractor, grown by detail_margin_px. None: the
+        whole frame (nearest_background off, or a corner behind the camera)."""
+        c = self.config
+        if not c.nearest_background:
+            return None
+        feet = deck_outer.copy()
+        feet[:, 2] = 0.0
+        groups = [np.vstack((deck_outer, feet))]
+        if self._distractor_world is not None:
+            groups.append(self._distractor_world)
+        boxes = []
+        for points in groups:
+            p_cam = (points - p_world_cam) @ R_world_cam          # rows: R_cw @ (p - c)
+            if np.any(p_cam[:, 2] <= _NEAR_M):
+                return None
+            uv = p_cam[:, :2] / p_cam[:, 2:3] * c.focal_px + (c.width / 2.0, c.height / 2.0)
+            m = c.detail_margin_px
+            u0, v0 = max(int(uv[:, 0].min()) - m, 0), max(int(uv[:, 1].min()) - m, 0)
+            u1, v1 = min(int(uv[:, 0].max()) + m + 2, c.width), min(int(uv[:, 1].max()) + m + 2, c.height)
+            if u0 < u1 and v0 < v1:
+                boxes.append((u0, v0, u1, v1))
+        if sum((u1 - u0) * (v1 - v0) for u0, v0, u1, v1 in boxes) > _DETAIL_MAX_SHARE * c.width * c.height:
+            return None                              # one bilinear warp of the whole frame costs less
+        return boxes
+
+    def _draw_ground(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray,
+                     detail_boxes: list[tuple[int, int, int, int]] | None = None) -> None:
+        """The ground texture warped into the frame: bilinear in detail_boxes and nearest-neighbour elsewhere,
+        or bilinear everywhere if detail_boxes is None."""
         c = self.config
         height_agl_m = -p_world_cam[2]
         # Pick the mip level whose texel is closest to the footprint of an image
@@ -403,15 +448,15 @@ class DownwardCamera:
         o = (k - 1.0) / 2.0
         world_from_texel = np.array([[0.0, -s * k, n0 - s * o], [s * k, 0.0, e0 + s * o], [0.0, 0.0, 1.0]])
         texel_from_img = np.linalg.inv(self._ground_homography(p_world_cam, R_world_cam) @ world_from_texel)
-        in_texture = self._view_inside(texel_from_img, texture.shape[0])
-        cv2.warpPerspective(
-            texture,
-            texel_from_img,
-            (c.width, c.height),
-            dst=frame,
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_REPLICATE if in_texture else cv2.BORDER_WRAP,
-        )
+        border = cv2.BORDER_REPLICATE if self._view_inside(texel_from_img, texture.shape[0]) else cv2.BORDER_WRAP
+        flags = cv2.WARP_INVERSE_MAP | (cv2.INTER_LINEAR if detail_boxes is None else cv2.INTER_NEAREST)
+        cv2.warpPerspective(texture, texel_from_img, (c.width, c.height), dst=frame, flags=flags, borderMode=border)
+        for u0, v0, u1, v1 in detail_boxes or ():
+            # The box's pixel (x, y) is the frame's (u0 + x, v0 + y).
+            from_box = texel_from_img @ np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+            region = frame[v0:v1, u0:u1]
+            cv2.warpPerspective(texture, from_box, (u1 - u0, v1 - v0), dst=region,
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border)
         self._draw_sky(frame, R_world_cam)
 
     def _view_inside(self, texel_from_img: np.ndarray, texture_px: int) -> bool:
@@ -437,8 +482,9 @@ class DownwardCamera:
         if len(sky) >= 3:
             self._fill_image_polygon(frame, sky, _SKY_BGR)
 
-    def _draw_box(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray, pose: PlatformPose) -> None:
-        top = pose.corners_world(self.platform.size_m)
+    def _draw_box(self, frame: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray, pose: PlatformPose,
+                  top: np.ndarray, outer: np.ndarray) -> None:
+        """The box's visible faces; top and outer: its top's corners, without and with the border."""
         bottom = top.copy()
         bottom[:, 2] = 0.0
         side_bgr = _shade(self.platform.color_bgr, _SIDE_SHADE)
@@ -452,7 +498,6 @@ class DownwardCamera:
                 self._fill_world_polygon(frame, np.array([top[i], top[j], bottom[j], bottom[i]]), side_bgr, p_world_cam, R_world_cam)
         if p_world_cam[2] < -pose.height_m:
             if self.platform.border_m > 0.0:
-                outer = pose.corners_world(self.platform.size_m + 2.0 * self.platform.border_m)
                 self._fill_world_polygon(frame, outer, self.platform.border_bgr, p_world_cam, R_world_cam)
             self._fill_world_polygon(frame, top, self.platform.color_bgr, p_world_cam, R_world_cam)
             if self._panel is not None:
