@@ -397,3 +397,21 @@ def test_constant_frames_are_not_written_into_by_later_frames(noisy_cam):
     for _ in range(20):
         last = noisy_cam.render(*inside, PlatformPose(0.0, 0.0, 0.0)).astype(float)
     assert abs(last.mean() - first.mean()) < 0.5
+
+
+def test_a_barrel_lens_shows_what_lies_beyond_the_pinhole_image_where_the_lens_puts_it():
+    """A deck whose centre projects 18 px left of a pinhole image is inside the barrel lens's view; it must be
+    drawn at its distorted projection (OpenCV's model), not smeared from the pinhole image's border."""
+    config = CameraConfig(noise_std=0.0, distortion=(-0.2, 0.05, 0.001, 0.0))
+    cam = DownwardCamera(config, seed=3)
+    p_body, pose = [0.0, 0.0, -4.0], PlatformPose(north=3.2, east=-4.4, yaw=0.0)
+    p_cam, R_world_cam = cam.camera_pose(p_body, 0.0, 0.0, 0.0)
+    centre_cam = R_world_cam.T @ (pose.p_world_top - p_cam)
+    assert expected_pixel(pose.p_world_top, p_body, 0.0, 0.0, 0.0)[0] < 0.0       # beyond the pinhole image
+    lens_uv, _ = cv2.projectPoints(centre_cam.reshape(1, 1, 3), np.zeros(3), np.zeros(3), config.intrinsics(),
+                                   np.array(config.distortion))
+    u, v = lens_uv.ravel()
+    assert 0.0 < u < W and 0.0 < v < H
+    ys, xs = np.nonzero(top_mask(cam.render(p_body, 0.0, 0.0, 0.0, pose)))
+    assert len(xs) > 100
+    assert np.hypot(xs.mean() - u, ys.mean() - v) < 6.0    # the top's centroid near its centre's image

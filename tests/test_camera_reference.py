@@ -2,7 +2,9 @@
 
 tests/data/camera_reference.npz holds, for each frame below, the mean and the standard deviation of every
 16 x 16 block and channel (rounded to 8 bits), from the renderer as of commit 91294d4 (before the lockstep
-speed work). The means catch anything moved or recoloured (the deck, its sides, the border, the tags'
+speed work), but for the lens camera's, regenerated when the lens got its canvas (before, the 37 % of its
+blocks that see beyond the pinhole image showed that image's border smeared outwards; every other block
+was within 2 levels of 91294d4's). The means catch anything moved or recoloured (the deck, its sides, the border, the tags'
 panel, a distractor, the sky, the ground's texture), the deviations any change of sharpness (the mip
 level, the blur, the noise). Regenerate only for a change meant to alter the image, and say so:
 `python tests/test_camera_reference.py` writes the file from the renderer on the path.

@@ -30,8 +30,8 @@ from sitl_mock.sim.platform import PlatformConfig, PlatformPose
 
 BORDERS = {"none": None, "light": (225, 225, 225), "dark": (40, 40, 40)}
 BORDER_M = 0.06
-# A lens whose distorted view lies inside the pinhole render (the renderer cannot draw beyond its view).
-DISTORTION = (0.12, -0.02, 0.0, 0.0)
+# A barrel lens, as a wide-angle camera's is: its view reaches beyond the pinhole image's corners.
+DISTORTION = (-0.2, 0.05, 0.001, 0.0)
 MAX_TILT_RAD = math.radians(2.0)
 
 

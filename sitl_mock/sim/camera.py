@@ -285,6 +285,14 @@ def _inset_convex(uv, inset_px: float) -> list[tuple[float, float]]:
     return out
 
 
+def _ground_homography(K: np.ndarray, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
+    """3x3 H mapping a ground point (north, east, 1) to homogeneous pixel coordinates of intrinsics K."""
+    # For p = (n, e, 0): p_cam = R_cw @ p + t = n * R_cw[:, 0] + e * R_cw[:, 1] + t.
+    R_cw = R_world_cam.T
+    t = -R_cw @ p_world_cam
+    return K @ np.column_stack((R_cw[:, 0], R_cw[:, 1], t))
+
+
 # --------------------------------------------------------------------------
 # Camera
 
@@ -306,15 +314,19 @@ class DownwardCamera:
         self._blur_kernel = (
             _motion_blur_kernel(config.motion_blur_px, config.motion_blur_angle_deg) if config.motion_blur_px > 0 else None
         )
+        # The scene is drawn on a pinhole canvas: the image itself, or with a lens, the image grown by what
+        # the lens brings into view beyond its corners (else the remap would smear the canvas's border there).
+        self._distort_maps, pad = self._distortion_maps() if config.distortion else (None, (0, 0, 0, 0))
+        self._canvas_wh = (config.width + pad[0] + pad[2], config.height + pad[1] + pad[3])
+        self._K_canvas = self._K + np.array([[0.0, 0.0, pad[0]], [0.0, 0.0, pad[1]], [0.0, 0.0, 0.0]])
         self._frustum = self._frustum_planes()
-        self._distort_maps = self._distortion_maps() if config.distortion else None
         self._panel = _marker_panel(platform) if platform.markers else None
         self._distractor_world = config.distractor.corners_world() if config.distractor is not None else None
         self._panel_bgr = cv2.cvtColor(self._panel[0], cv2.COLOR_GRAY2BGR) if self._panel is not None else None
-        # Per-frame constants: the ray of pixel (u, v, 1) in the camera frame is K^-1 (u, v, 1), the
-        # image's corner pixels (homogeneous), and the image grown by the clip margin (for the sky).
-        self._K_inv = np.linalg.inv(self._K)
-        w, h, m = config.width, config.height, _CLIP_MARGIN_PX
+        # Per-frame constants: the ray of canvas pixel (u, v, 1) in the camera frame is K^-1 (u, v, 1), the
+        # canvas's corner pixels (homogeneous), and the canvas grown by the clip margin (for the sky).
+        self._K_inv = np.linalg.inv(self._K_canvas)
+        (w, h), m = self._canvas_wh, _CLIP_MARGIN_PX
         self._corner_pixels = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
         self._margin_rect = np.array([[-m, -m], [w - 1 + m, -m], [w - 1 + m, h - 1 + m], [-m, h - 1 + m]])
         self._black = np.zeros((h, w, 3), np.uint8)   # constant frames, copied (a numpy fill would cost 2 ms)
@@ -348,25 +360,19 @@ class DownwardCamera:
 
     def ground_homography(self, p_world_body, roll: float, pitch: float, yaw: float) -> np.ndarray:
         """3x3 H mapping a ground point (north, east, 1) to homogeneous pixel coordinates."""
-        return self._ground_homography(*self.camera_pose(p_world_body, roll, pitch, yaw))
-
-    def _ground_homography(self, p_world_cam: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
-        # For p = (n, e, 0): p_cam = R_cw @ p + t = n * R_cw[:, 0] + e * R_cw[:, 1] + t.
-        R_cw = R_world_cam.T
-        t = -R_cw @ p_world_cam
-        return self._K @ np.column_stack((R_cw[:, 0], R_cw[:, 1], t))
+        return _ground_homography(self._K, *self.camera_pose(p_world_body, roll, pitch, yaw))
 
     def _frustum_planes(self) -> np.ndarray:
-        """Rows (a, b, c, d) of half-spaces a x + b y + c z + d >= 0 in camera coordinates: the image plus a margin."""
-        c = self.config
-        f, cx, cy, m = self.config.focal_px, c.width / 2.0, c.height / 2.0, _CLIP_MARGIN_PX
+        """Rows (a, b, c, d) of half-spaces a x + b y + c z + d >= 0 in camera coordinates: the canvas plus a margin."""
+        (w, h), m = self._canvas_wh, _CLIP_MARGIN_PX
+        f, cx, cy = self.config.focal_px, self._K_canvas[0, 2], self._K_canvas[1, 2]
         return np.array(
             [
                 [0.0, 0.0, 1.0, -_NEAR_M],
                 [f, 0.0, cx + m, 0.0],  # u >= -m
-                [-f, 0.0, c.width - 1 + m - cx, 0.0],  # u <= width - 1 + m
+                [-f, 0.0, w - 1 + m - cx, 0.0],  # u <= width - 1 + m
                 [0.0, f, cy + m, 0.0],  # v >= -m
-                [0.0, -f, c.height - 1 + m - cy, 0.0],  # v <= height - 1 + m
+                [0.0, -f, h - 1 + m - cy, 0.0],  # v <= height - 1 + m
             ]
         )
 
@@ -376,7 +382,7 @@ class DownwardCamera:
         """H x W x 3 BGR8 image seen from the body pose; advances the noise RNG by one frame."""
         c = self.config
         p_world_cam, R_world_cam = self.camera_pose(p_world_body, roll, pitch, yaw)
-        frame = np.empty((c.height, c.width, 3), np.uint8)
+        frame = np.empty((self._canvas_wh[1], self._canvas_wh[0], 3), np.uint8)
         cam_z = p_world_cam[2]
         # A camera touching the deck top counts as inside: it sees the top edge-on.
         inside_box = -platform_pose.height_m <= cam_z and platform_pose.contains(
@@ -404,6 +410,7 @@ class DownwardCamera:
         c = self.config
         if not c.nearest_background:
             return None
+        width, height = self._canvas_wh
         feet = deck_outer.copy()
         feet[:, 2] = 0.0
         groups = [np.vstack((deck_outer, feet))]
@@ -414,13 +421,13 @@ class DownwardCamera:
             p_cam = (points - p_world_cam) @ R_world_cam          # rows: R_cw @ (p - c)
             if np.any(p_cam[:, 2] <= _NEAR_M):
                 return None
-            uv = p_cam[:, :2] / p_cam[:, 2:3] * c.focal_px + (c.width / 2.0, c.height / 2.0)
+            uv = p_cam[:, :2] / p_cam[:, 2:3] * c.focal_px + self._K_canvas[:2, 2]
             m = c.detail_margin_px
             u0, v0 = max(int(uv[:, 0].min()) - m, 0), max(int(uv[:, 1].min()) - m, 0)
-            u1, v1 = min(int(uv[:, 0].max()) + m + 2, c.width), min(int(uv[:, 1].max()) + m + 2, c.height)
+            u1, v1 = min(int(uv[:, 0].max()) + m + 2, width), min(int(uv[:, 1].max()) + m + 2, height)
             if u0 < u1 and v0 < v1:
                 boxes.append((u0, v0, u1, v1))
-        if sum((u1 - u0) * (v1 - v0) for u0, v0, u1, v1 in boxes) > _DETAIL_MAX_SHARE * c.width * c.height:
+        if sum((u1 - u0) * (v1 - v0) for u0, v0, u1, v1 in boxes) > _DETAIL_MAX_SHARE * width * height:
             return None                              # one bilinear warp of the whole frame costs less
         return boxes
 
@@ -447,10 +454,10 @@ class DownwardCamera:
         k = 2.0**level
         o = (k - 1.0) / 2.0
         world_from_texel = np.array([[0.0, -s * k, n0 - s * o], [s * k, 0.0, e0 + s * o], [0.0, 0.0, 1.0]])
-        texel_from_img = np.linalg.inv(self._ground_homography(p_world_cam, R_world_cam) @ world_from_texel)
+        texel_from_img = np.linalg.inv(_ground_homography(self._K_canvas, p_world_cam, R_world_cam) @ world_from_texel)
         border = cv2.BORDER_REPLICATE if self._view_inside(texel_from_img, texture.shape[0]) else cv2.BORDER_WRAP
         flags = cv2.WARP_INVERSE_MAP | (cv2.INTER_LINEAR if detail_boxes is None else cv2.INTER_NEAREST)
-        cv2.warpPerspective(texture, texel_from_img, (c.width, c.height), dst=frame, flags=flags, borderMode=border)
+        cv2.warpPerspective(texture, texel_from_img, self._canvas_wh, dst=frame, flags=flags, borderMode=border)
         for u0, v0, u1, v1 in detail_boxes or ():
             # The box's pixel (x, y) is the frame's (u0 + x, v0 + y).
             from_box = texel_from_img @ np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
@@ -514,7 +521,7 @@ class DownwardCamera:
         R_cw = R_world_cam.T
         # Texel (tx, ty) -> deck (forward, right) = (x_max - (ty + 1/2) s, y_min + (tx + 1/2) s) -> image.
         deck_from_texel = np.array([[0.0, -s, x_max - s / 2], [s, 0.0, y_min + s / 2], [0.0, 0.0, 1.0]])
-        image_from_deck = self._K @ np.column_stack((R_cw @ e_fwd, R_cw @ e_right, R_cw @ (pose.p_world_top - p_world_cam)))
+        image_from_deck = self._K_canvas @ np.column_stack((R_cw @ e_fwd, R_cw @ e_right, R_cw @ (pose.p_world_top - p_world_cam)))
         H = image_from_deck @ deck_from_texel
         rows, cols = texture.shape
         corners = np.array([[0, 0, 1], [cols, 0, 1], [cols, rows, 1], [0, rows, 1]], float) @ H.T
@@ -539,7 +546,7 @@ class DownwardCamera:
             poly_cam = _clip_convex(poly_cam, plane)
         if len(poly_cam) < 3:
             return
-        uvw = poly_cam @ self._K.T
+        uvw = poly_cam @ self._K_canvas.T
         self._fill_image_polygon(frame, (uvw[:, :2] / uvw[:, 2:3]).tolist(), color_bgr)
 
     @staticmethod
@@ -590,11 +597,16 @@ class DownwardCamera:
             frame = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
         return frame
 
-    def _distortion_maps(self) -> tuple[np.ndarray, np.ndarray]:
-        """For each pixel of the distorted image, where it is in the pinhole image (OpenCV's lens model)."""
+    def _distortion_maps(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[int, int, int, int]]:
+        """For each pixel of the distorted image, where it is on the pinhole canvas (OpenCV's lens model), and the
+        canvas's margins (left, top, right, bottom) beyond the pinhole image: what the lens brings into view (a
+        barrel lens's corners), plus a pixel for the bilinear taps."""
         c = self.config
         u, v = np.meshgrid(np.arange(c.width, dtype=np.float32), np.arange(c.height, dtype=np.float32))
         pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
         undistorted = cv2.undistortPoints(pts, self._K, np.array(c.distortion, float), P=self._K).reshape(c.height,
                                                                                                           c.width, 2)
-        return undistorted[..., 0].astype(np.float32), undistorted[..., 1].astype(np.float32)
+        x, y = undistorted[..., 0], undistorted[..., 1]
+        pad = (max(math.ceil(-x.min()) + 1, 0), max(math.ceil(-y.min()) + 1, 0),
+               max(math.ceil(x.max() - (c.width - 1)) + 1, 0), max(math.ceil(y.max() - (c.height - 1)) + 1, 0))
+        return ((x + pad[0]).astype(np.float32), (y + pad[1]).astype(np.float32)), pad
