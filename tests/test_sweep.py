@@ -11,6 +11,7 @@ import pytest
 
 from sitl_mock import cli
 from sitl_mock.lab import sweep as sw
+from sitl_mock.lab.harness import AttemptResult
 from sitl_mock.lab.sweep_report import bin_edges, bin_index, success_table, wilson_interval, write_report
 from sitl_mock.lab.sweep_store import COLUMN_NAMES, WALL_TIME_COLUMNS, ResultStore, pyarrow_available, read_rows
 
@@ -206,3 +207,19 @@ def test_the_command_line_refuses_a_bad_sweep_file(tmp_path, capsys):
     path = _write_sweep(tmp_path / "bad.yaml", {**SMALL, "colour": "red"})
     assert cli.main(["sweep", "run", path, "--jobs", "1"]) == 2
     assert "unknown key 'colour'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fields, outcome, detail", [
+    (dict(outcome="touchdown", success=True, surface="deck", touchdown_error_m=0.1), "landed", "landed (0.10 m)"),
+    (dict(outcome="touchdown", success=False, surface="ground"), "off_deck", "touched down on the ground"),
+    (dict(outcome="touchdown", success=False, surface="deck", crashed=True), "off_deck", "crashed"),
+    (dict(outcome="touchdown", success=False, surface="deck"), "off_deck",
+     "touchdown, but not on the deck when disarmed"),
+    # The deck touched, then the landing abandoned: safe, not landed, and not off the deck.
+    (dict(outcome="aborted", success=False, surface="deck"), "no_landing", "aborted after touching the deck"),
+    (dict(outcome="relocalized", success=False, surface="ground"), "off_deck", "re-localized"),
+    (dict(outcome=None, success=False, surface=None), "no_landing", "unfinished"),
+])
+def test_an_attempt_is_off_the_deck_only_if_it_touched_down_elsewhere(fields, outcome, detail):
+    attempt = AttemptResult(**{**dict(index=1, start_t=10.0, end_t=20.0, touchdown_error_m=None), **fields})
+    assert sw.attempt_outcome(attempt) == (outcome, detail)

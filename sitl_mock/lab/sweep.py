@@ -34,13 +34,16 @@ from companion.config import CompanionConfig, load_config
 from companion.config_loader import ConfigError, build, find_yaml, read_yaml
 from companion.core.cycle_mission import CycleConfig
 from sitl_mock.lab.campaign import describe
-from sitl_mock.lab.harness import LINK_LATENCY_S, FlightResult, run_flight
+from sitl_mock.lab.harness import LINK_LATENCY_S, AttemptResult, FlightResult, run_flight
 from sitl_mock.lab.scenarios import CONFIG_DIR, load_scenario, with_wind
 from sitl_mock.sim.scenario import Scenario
 from sitl_mock.sim.ugv import TRAJECTORIES
 
 SWEEP_DIR = CONFIG_DIR / "sweeps"
-OUTCOMES = ("landed", "off_deck", "no_landing")   # on the deck / touched down elsewhere / never touched down
+# landed: on the deck, by the truth. off_deck: the attempt's last touchdown was on the ground or a crash, or the
+# companion ended it in a touchdown the truth does not find on the deck. no_landing: anything else (no
+# touchdown, or the deck touched and the landing abandoned: its detail says so).
+OUTCOMES = ("landed", "off_deck", "no_landing")
 DEFAULT_CYCLE = dict(land_after_s=10.0, land_after="takeoff", rest_s=1.0, first_takeoff_s=1.0)
 DEFAULT_MAX_SIM_S = 60.0
 SENSOR_NOISE_FIELDS = ("rangefinder_noise_m", "accel_noise_mps2", "gyro_noise_radps", "attitude_noise_rad",
@@ -284,22 +287,28 @@ def fly_attempt(sweep: Sweep, attempt: int, keep_trace: bool = False,
 
 def attempt_row(sweep: Sweep, attempt: int, seed: int, values: dict, result: FlightResult) -> dict:
     a = result.attempts[0] if result.attempts else None
-    if a is not None and a.success:
-        outcome = "landed"
-    elif a is not None and a.surface is not None:
-        outcome = "off_deck"
-    else:
-        outcome = "no_landing"
+    outcome, detail = attempt_outcome(a)
     e = result.tracking_errors
     return {
         "sweep_id": sweep.sweep_id, "sweep_file": sweep.source, "attempt": attempt, "seed": seed, **values,
-        "outcome": outcome, "detail": describe(a) if a is not None else "no land signal",
+        "outcome": outcome, "detail": detail,
         "touchdown_error_m": a.touchdown_distance_m if a is not None else None,
         "mae_x_m": _finite(e.mae_x), "mae_y_m": _finite(e.mae_y),
         "max_abs_x_m": e.max_abs_x if e.n else None, "max_abs_y_m": e.max_abs_y if e.n else None,
         "relocalizations": result.relocalizations, "sim_time_s": result.sim_time_s,
         "wall_time_s": result.wall_time_s,
     }
+
+
+def attempt_outcome(a: AttemptResult | None) -> tuple[str, str]:
+    """(outcome, detail) of an attempt (see OUTCOMES)."""
+    if a is None:
+        return "no_landing", "no land signal"
+    if a.success:
+        return "landed", describe(a)
+    if a.surface == "ground" or a.crashed or a.outcome == "touchdown":
+        return "off_deck", describe(a)
+    return "no_landing", describe(a) + (" after touching the deck" if a.surface == "deck" else "")
 
 
 def _finite(x: float) -> float | None:

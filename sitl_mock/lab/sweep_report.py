@@ -127,7 +127,10 @@ def write_report(rows: list[dict], out_dir: Path, results_name: str, plots: bool
              f"by the ground truth. Confidence intervals are Wilson score intervals at 95 %.", "",
              "## Outcomes", "",
              f"Landed on the deck: **{len(landed)}/{n} = {_pct(len(landed) / n)}** (95 % CI {_pct(lo)} - "
-             f"{_pct(hi)}).", ""]
+             f"{_pct(hi)}).", "",
+             "off_deck: the attempt's last touchdown was on the ground or a crash, or the companion ended it in "
+             "a touchdown the truth does not find on the deck when disarmed. no_landing: no touchdown, or the "
+             "deck touched and the landing abandoned (a climb-off): safe, not landed.", ""]
     for outcome in OUTCOMES:
         group = [r for r in rows if r["outcome"] == outcome]
         details = defaultdict(int)
