@@ -223,3 +223,16 @@ def test_the_command_line_refuses_a_bad_sweep_file(tmp_path, capsys):
 def test_an_attempt_is_off_the_deck_only_if_it_touched_down_elsewhere(fields, outcome, detail):
     attempt = AttemptResult(**{**dict(index=1, start_t=10.0, end_t=20.0, touchdown_error_m=None), **fields})
     assert sw.attempt_outcome(attempt) == (outcome, detail)
+
+
+def test_replay_flies_an_attempt_in_its_conditions_with_another_config(small_sweep, pool_rows, capsys):
+    spec, folder = small_sweep
+    sweep_file = folder / "small.yaml"
+    first = min(pool_rows, key=lambda r: r["attempt"])
+    # The paper's configuration in attempt 1's conditions: the same wind, path and seed, another controller.
+    assert cli.main(["sweep", "replay", str(sweep_file), "--attempt", "1", "--config", "paper"]) == 0
+    row = dict(line.split(": ", 1) for line in capsys.readouterr().out.splitlines())
+    assert row["config"] == "paper" and row["seed"] == str(first["seed"]) and row["path"] == first["path"]
+    assert float(row["mae_x_m"]) != pytest.approx(first["mae_x_m"], rel=1e-6)      # flown with another law
+    assert cli.main(["sweep", "replay", str(sweep_file), "--attempt", "1", "--config", "no-such-config"]) == 2
+    assert "--config" in capsys.readouterr().err

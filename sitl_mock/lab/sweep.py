@@ -275,9 +275,14 @@ def scenario_for(base: Scenario, values: dict) -> Scenario:
 
 
 def fly_attempt(sweep: Sweep, attempt: int, keep_trace: bool = False,
-                log_path: Path | str | None = None) -> tuple[dict, FlightResult]:
-    """Fly one attempt; (its row, the flight). Pure function of (sweep, attempt) but for wall_time_s."""
+                log_path: Path | str | None = None, config: str | None = None) -> tuple[dict, FlightResult]:
+    """Fly one attempt; (its row, the flight). Pure function of (sweep, attempt) but for wall_time_s.
+
+    config: another companion configuration (name or YAML path) in place of the attempt's, in the same
+    conditions and seed: a candidate controller tried on the attempt a sweep found hard."""
     values = draw_conditions(sweep, attempt)
+    if config is not None:
+        values["config"] = config
     seed = attempt_seed(sweep, attempt)
     scenario = scenario_for(_base_scenario(sweep.sim), values)
     result = run_flight(scenario, _companion_config(values["config"]), sweep.cycle, seed, sweep.max_sim_s,

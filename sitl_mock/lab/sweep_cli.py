@@ -29,6 +29,8 @@ def add_sweep_parser(commands) -> None:
     replay.add_argument("--attempt", type=_whole, required=True, metavar="N")
     replay.add_argument("--plot", metavar="PNG", help="its trajectories and errors (needs matplotlib)")
     replay.add_argument("--log", metavar="CSV", help="its per-frame log")
+    replay.add_argument("--config", metavar="NAME", help="another companion configuration (config/NAME.yaml or a "
+                                                         "YAML file) in the attempt's conditions and seed")
     replay.set_defaults(func=cmd_replay)
     report = actions.add_parser("report", help="success rates with Wilson intervals, errors, plots, worst cases")
     report.add_argument("results", metavar="RESULTS", help="a results file of `sweep run`")
@@ -86,6 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from companion.config_loader import ConfigError
     from sitl_mock.lab import campaign
     from sitl_mock.lab import sweep as sw
 
@@ -97,7 +100,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return _error(str(exc))
     if args.attempt > spec.attempts:
         print(f"{PROG}: note: attempt {args.attempt} is beyond the file's {spec.attempts}", file=sys.stderr)
-    row, result = sw.fly_attempt(spec, args.attempt, keep_trace=bool(args.plot), log_path=args.log)
+    if args.config is not None:
+        try:
+            sw.load_config(args.config)
+        except ConfigError as exc:
+            return _error(f"--config: {exc}")
+    row, result = sw.fly_attempt(spec, args.attempt, keep_trace=bool(args.plot), log_path=args.log,
+                                 config=args.config)
     for key, value in row.items():
         print(f"{key}: {value}")
     if args.plot:
