@@ -12,7 +12,8 @@ import pytest
 from sitl_mock import cli
 from sitl_mock.lab import sweep as sw
 from sitl_mock.lab.harness import AttemptResult
-from sitl_mock.lab.sweep_report import bin_edges, bin_index, success_table, wilson_interval, write_report
+from sitl_mock.lab.sweep_report import (bin_edges, bin_index, comparison_lines, mcnemar_exact_p, success_table,
+                                        wilson_interval, write_report)
 from sitl_mock.lab.sweep_store import COLUMN_NAMES, WALL_TIME_COLUMNS, ResultStore, pyarrow_available, read_rows
 
 # The paper's abort threshold (section 3.1), as tests/test_harness.py uses it: a touchdown further off
@@ -236,3 +237,34 @@ def test_replay_flies_an_attempt_in_its_conditions_with_another_config(small_swe
     assert float(row["mae_x_m"]) != pytest.approx(first["mae_x_m"], rel=1e-6)      # flown with another law
     assert cli.main(["sweep", "replay", str(sweep_file), "--attempt", "1", "--config", "no-such-config"]) == 2
     assert "--config" in capsys.readouterr().err
+
+
+def test_the_exact_mcnemar_test_matches_the_binomial_tail():
+    assert mcnemar_exact_p(0, 5) == pytest.approx(2 / 32)             # 5 discordant pairs, all one way
+    assert mcnemar_exact_p(1, 9) == pytest.approx(2 * 11 / 1024)
+    assert mcnemar_exact_p(4, 4) == 1.0 and mcnemar_exact_p(0, 0) == 1.0
+
+
+def _paired(rows, config, outcomes):
+    return [{**r, "config": config, "outcome": o, "detail": "landed (0.05 m)" if o == "landed" else "unfinished"}
+            for r, o in zip(rows, outcomes)]
+
+
+def test_compare_pairs_the_same_attempts_and_counts_who_landed_them(pool_rows, tmp_path, capsys):
+    base = sorted(pool_rows, key=lambda r: r["attempt"])
+    a, b = _paired(base, "default", ["landed", "landed"]), _paired(base, "paper", ["no_landing", "landed"])
+    for name, rows in (("a.csv", a), ("b.csv", b)):
+        store = ResultStore(tmp_path / name, rows[0]["sweep_id"])
+        for row in rows:
+            store.append(row)
+    assert cli.main(["sweep", "compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]) == 0
+    text = capsys.readouterr().out
+    assert "| all | 2 | 2 | 1 | 1 | 0 | 1 |" in text                    # one discordant pair: p = 1
+    assert "## Landed only with A (a.csv): 1" in text and "## Landed only with B (b.csv): 0" in text
+    assert f"--attempt {base[0]['attempt']} " in text
+
+
+def test_compare_refuses_attempts_flown_in_other_conditions(pool_rows):
+    other = [{**r, "v_mps": r["v_mps"] + 0.1} for r in pool_rows]
+    with pytest.raises(ValueError, match="v_mps differs"):
+        comparison_lines(pool_rows, other, "a", "b")

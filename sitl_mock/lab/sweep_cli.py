@@ -37,6 +37,12 @@ def add_sweep_parser(commands) -> None:
     report.add_argument("--out", required=True, metavar="DIR", help="folder for README.md and the plots")
     report.add_argument("--no-plots", action="store_true", help="markdown only (without matplotlib)")
     report.set_defaults(func=cmd_report)
+    compare = actions.add_parser("compare", help="two results files of the same sweep with another config: paired "
+                                                 "landings per path, exact McNemar test")
+    compare.add_argument("results_a", metavar="A", help="a results file of `sweep run`")
+    compare.add_argument("results_b", metavar="B", help="the same sweep's attempts with another config")
+    compare.add_argument("--out", metavar="MD", help="write the markdown there instead of printing it")
+    compare.set_defaults(func=cmd_compare)
 
 
 def _whole(text: str) -> int:
@@ -130,4 +136,23 @@ def cmd_report(args: argparse.Namespace) -> int:
         return _error(str(exc), 1)
     for path in files:
         print(f"{PROG}: wrote {path}", file=sys.stderr)
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from sitl_mock.lab.sweep_report import comparison_lines
+    from sitl_mock.lab.sweep_store import read_rows
+
+    try:
+        text = "\n".join(comparison_lines(read_rows(Path(args.results_a)), read_rows(Path(args.results_b)),
+                                          Path(args.results_a).name, Path(args.results_b).name)) + "\n"
+    except ValueError as exc:
+        return _error(str(exc))
+    except OSError as exc:
+        return _error(f"{exc.filename}: {exc.strerror or exc}", 1)
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"{PROG}: wrote {args.out}", file=sys.stderr)
+    else:
+        print(text, end="")
     return 0

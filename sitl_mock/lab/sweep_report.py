@@ -250,3 +250,64 @@ def _save(fig, plt, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+# -- two sweeps of the same conditions ------------------------------------------------------------
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar test: the chance of discordant pairs at least this lopsided if either
+    configuration is as likely to be the one that lands (a binomial with p = 1/2 on the discordant pairs)."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_attempts(rows_a: list[dict], rows_b: list[dict]) -> list[tuple[dict, dict]]:
+    """The attempts both results files hold, as (a, b) pairs; raises ValueError unless each pair was flown in
+    the same conditions and seed (but for the configuration): a comparison of unrelated attempts means nothing."""
+    by_attempt = {r["attempt"]: r for r in rows_b}
+    same = [c.name for c in CONDITIONS if c.name != "config"] + ["seed"]
+    pairs = []
+    for a in sorted(rows_a, key=lambda r: r["attempt"]):
+        b = by_attempt.get(a["attempt"])
+        if b is None:
+            continue
+        differ = [name for name in same if a[name] != b[name]]
+        if differ:
+            raise ValueError(f"attempt {a['attempt']}: {differ[0]} differs ({a[differ[0]]!r} against "
+                             f"{b[differ[0]]!r}): not the same sweep with another configuration")
+        pairs.append((a, b))
+    return pairs
+
+
+def comparison_lines(rows_a: list[dict], rows_b: list[dict], name_a: str, name_b: str) -> list[str]:
+    """Markdown: how often each configuration landed on the same attempts, overall and per path, the exact
+    McNemar test on the attempts only one of them landed, and those attempts with their replay commands."""
+    pairs = paired_attempts(rows_a, rows_b)
+    if not pairs:
+        raise ValueError(f"{name_a} and {name_b} have no attempt in common")
+    config_a = sorted({a["config"] for a, _ in pairs})
+    config_b = sorted({b["config"] for _, b in pairs})
+    lines = [f"# {name_a} ({', '.join(config_a)}) against {name_b} ({', '.join(config_b)})", "",
+             f"{len(pairs)} attempts flown by both in the same conditions and seed. Only A: landed with A, not "
+             f"with B. p: two-sided exact McNemar test on those discordant attempts.", "",
+             "| path | attempts | landed A | landed B | only A | only B | p |", "|---|---|---|---|---|---|---|"]
+    groups = [("all", pairs)] + [(p, [(a, b) for a, b in pairs if a["path"] == p])
+                                 for p in sorted({a["path"] for a, _ in pairs})]
+    for label, group in groups:
+        won = [(a["outcome"] == "landed", b["outcome"] == "landed") for a, b in group]
+        only_a, only_b = sum(x and not y for x, y in won), sum(y and not x for x, y in won)
+        lines.append(f"| {label} | {len(group)} | {sum(x for x, _ in won)} | {sum(y for _, y in won)} | {only_a} | "
+                     f"{only_b} | {mcnemar_exact_p(only_a, only_b):.3g} |")
+    lines.append("")
+    for title, first in ((f"Landed only with A ({name_a})", True), (f"Landed only with B ({name_b})", False)):
+        chosen = [(a, b) for a, b in pairs
+                  if (a["outcome"] == "landed", b["outcome"] == "landed") == (first, not first)]
+        lines += [f"## {title}: {len(chosen)}", ""]
+        if chosen:
+            lines += ["| attempt | path | v_mps | A | B | replay (A's configuration) |", "|---|---|---|---|---|---|"]
+            lines += [f"| {a['attempt']} | {a['path']} | {a['v_mps']:.3g} | {a['detail']} | {b['detail']} | "
+                      f"`{replay_command(a['sweep_file'], a['attempt'])}` |" for a, b in chosen]
+            lines.append("")
+    return lines
