@@ -77,6 +77,10 @@ mission:                        # section 3.1
                                   # rangefinder on the ground); on ArduCopter SITL the 0.5 s loss rule climbed off
                                   # the deck in 7 of 7 contacts
   final_contact_margin_s: 1.5
+  final_vertical_accel_mps2: 1.0  # (differs) the contact's expected time counts ArduCopter's WPNAV_ACCEL_Z (100
+                                  # cm/s^2: the last 0.7 m take 0.92 s, not 0.35 s; PX4 is at least as quick) and
+  final_gate_wait_max_s: 2.0      # waits, up to 2 s, while the gate holds the descent: the beyond_paper sweep's
+                                  # deadline aborts, 0.24-0.53 m above the deck (docs/sweeps/beyond_paper-discussion.md)
   touchdown_range_m: 0.15         # the rangefinder's height above the skids (0 here) plus a margin
 cycles:                         # section 4.2.3
   attempts: 50

@@ -112,6 +112,32 @@ def test_no_contact_in_the_expected_time_aborts_the_final_descent():
     assert "no contact" in str(events[-1])
 
 
+def test_the_expected_time_counts_the_autopilot_s_vertical_acceleration():
+    """From 0.3 m/s, 0.7 m at 1 m/s^2 towards 2 m/s take (sqrt(0.09 + 1.4) - 0.3) / 1 = 0.92 s, not 0.35 s."""
+    plain = step(landing(), 0.0, 0.7).events
+    shaped = step(landing(dataclasses.replace(FINAL, final_vertical_accel_mps2=1.0)), 0.0, 0.7).events
+    (a,), (b,) = ([e for e in events if isinstance(e, FinalDescent)] for events in (plain, shaped))
+    assert a.contact_within_s == pytest.approx(0.35 + FINAL.final_contact_margin_s)
+    assert b.contact_within_s == pytest.approx(math.sqrt(0.09 + 1.4) - 0.3 + FINAL.final_contact_margin_s)
+
+
+@pytest.mark.parametrize("wait_max_s", [0.0, 1.0, 5.0])
+def test_the_gate_s_hold_moves_the_deadline_on_up_to_its_cap(wait_max_s):
+    """A final descent held by the gate (error 0.3 m: rate 0) waits for it, but no longer than the cap."""
+    gated = dataclasses.replace(CONTROL, descent_full_error_m=0.15, descent_hold_error_m=0.3)   # as `default`
+    m = Mission(dataclasses.replace(FINAL, final_gate_wait_max_s=wait_max_s), gated, State.LANDING)
+    m.m.last_seen_t = 0.0
+    out = step(m, 0.0, ENTRY_M - 0.01)
+    (final,) = [e for e in out.events if isinstance(e, FinalDescent)]
+    m.m.last_error_m = 0.3                                        # the last measured error holds the descent
+    t = 0.0
+    while out.state == State.LANDING and t < 20.0:
+        t += DT
+        out = step(m, t, 0.5, vz=0.0)
+    assert out.state == State.RELOCALIZING and "no contact" in str(out.events[-1])
+    assert t == pytest.approx(final.contact_within_s + wait_max_s, abs=2 * DT)
+
+
 def test_a_reading_that_jumps_to_the_ground_aborts_the_final_descent():
     m = landing()
     step(m, 0.0, ENTRY_M - 0.01)

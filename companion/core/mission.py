@@ -105,6 +105,10 @@ class MissionConfig:
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
     final_descent: bool = False            # the final-descent rule below the whole-deck-in-view height
     final_contact_margin_s: float = 1.5    # contact expected within the descent law's time plus this
+    final_vertical_accel_mps2: float = 0.0  # the autopilot's vertical acceleration limit (ArduCopter's WPNAV_ACCEL_Z):
+                                            # the descent law's time counts it; 0: the rates are reached at once
+    final_gate_wait_max_s: float = 0.0     # the deadline moves on by the time the gate holds the descent, up to
+                                           # this much in all; 0: it does not
     final_ground_persist_s: float = 0.1    # the rangefinder on the ground (not the deck) this long: abort
     deck_fill_fraction: float = 0.5        # a view this much deck-coloured counts as seeing the deck
     request_retry_s: float = 1.0           # repeat an autopilot request that has not taken effect
@@ -114,6 +118,9 @@ class MissionConfig:
             raise ValueError(f"mission.touchdown_confirm_s: must be a positive number, got {self.touchdown_confirm_s!r}")
         if not 0.0 <= self.relocalize_follow_s < math.inf:
             raise ValueError(f"mission.relocalize_follow_s: must be 0 or more seconds, got {self.relocalize_follow_s!r}")
+        for name in ("final_vertical_accel_mps2", "final_gate_wait_max_s"):
+            if not 0.0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"mission.{name}: must be 0 (off) or a positive number, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -211,6 +218,8 @@ class _Memory:
     lost: bool = False
     last_request: dict[type, float] = field(default_factory=dict)
     final_deadline: float | None = None    # in the final descent: contact expected by then
+    final_waited_s: float = 0.0            # ... moved on by this much while the gate held the descent
+    final_last_t: float | None = None
     ground_since: float | None = None      # final descent: the rangefinder on the ground since
     contact_t: float | None = None         # LANDING: on the deck since, waiting for the autopilot's ON_GROUND
     last_error_m: float | None = None      # the last measured horizontal error (the descent gate's)
@@ -475,8 +484,16 @@ class Mission:
             if descent_share(self.control, m.last_error_m) < 1.0:
                 return False    # not committed while off the centre: the gated descent holds above it
             within = self._descent_time_s(x.height_m) + c.final_contact_margin_s
-            m.final_deadline = x.t + within
+            m.final_deadline, m.final_waited_s = x.t + within, 0.0
             events.append(FinalDescent(x.height_m, within))
+        elif c.final_gate_wait_max_s > 0.0 and m.final_last_t is not None:
+            # The gate slowed the descent (the share of the rate it withheld, over this frame): contact comes
+            # that much later.
+            held = (1.0 - descent_share(self.control, m.last_error_m)) * max(x.t - m.final_last_t, 0.0)
+            held = min(held, c.final_gate_wait_max_s - m.final_waited_s)
+            m.final_deadline += held
+            m.final_waited_s += held
+        m.final_last_t = x.t
         if x.on_ground_reading:
             m.ground_since = x.t if m.ground_since is None else m.ground_since
         else:
@@ -490,10 +507,18 @@ class Mission:
         return True
 
     def _descent_time_s(self, height_m: float) -> float:
-        """How long the landing law (section 3.3.1) takes from height_m to the deck."""
-        k = self.control
+        """How long the landing law (section 3.3.1) takes from height_m to the deck: the slow rate above
+        descent_switch_m, the fast one below, reached from the slow one at final_vertical_accel_mps2 (if set)."""
+        k, a = self.control, self.config.final_vertical_accel_mps2
         slow = max(0.0, height_m - k.descent_switch_m)
-        return slow / k.descent_high_mps + (height_m - slow) / k.descent_low_mps
+        fast = height_m - slow
+        v0, v1 = k.descent_high_mps, k.descent_low_mps
+        if a <= 0.0 or v1 <= v0:
+            return slow / v0 + fast / v1
+        speeding_up = (v1 * v1 - v0 * v0) / (2.0 * a)      # the distance it takes to reach the fast rate
+        if fast <= speeding_up:
+            return slow / v0 + (math.sqrt(v0 * v0 + 2.0 * a * fast) - v0) / a
+        return slow / v0 + (v1 - v0) / a + (fast - speeding_up) / v1
 
     def _out(self, vz, horizontal, requests, events, ride: bool = False) -> MissionOutput:
         return MissionOutput(self.state, vz, horizontal, ride, tuple(r for r in requests if r is not None),
