@@ -377,7 +377,7 @@ class Service:
                 s = self.config.service.link
                 link.stream_setpoints(s.setpoint_rate_hz, s.setpoint_hold_s)
                 self._streaming = True
-            link.send_velocity_level(*decision.setpoint)
+            link.send_velocity_level(*decision.setpoint, anchor=decision.anchor)
             if frame is not None:
                 self.stats.capture_to_setpoint_s.append(link.autopilot_time() - frame.t)
                 if frame.arrived_mono is not None:

@@ -82,6 +82,11 @@ mission:                        # section 3.1
   final_gate_wait_max_s: 2.0      # waits, up to 2 s, while the gate holds the descent: the beyond_paper sweep's
                                   # deadline aborts, 0.24-0.53 m above the deck (docs/sweeps/beyond_paper-discussion.md)
   touchdown_range_m: 0.15         # the rangefinder's height above the skids (0 here) plus a margin
+  touchdown_hold_position: true   # (ours) riding the deck, each setpoint also holds the vehicle where it is
+                                  # (ArduCopter: BODY_NED position offset 0): with velocity only, GUIDED's position
+                                  # target ran ahead of the carried vehicle on a turning or accelerating deck and the
+                                  # lean target wound up past 15 deg, so the land detector never agreed (16 of the
+                                  # beyond_paper sweep's first 1522 attempts climbed off the deck)
 cycles:                         # section 4.2.3
   attempts: 50
   land_after_s: 10.0

@@ -265,7 +265,7 @@ def test_slow_vision_does_not_hold_up_the_mavlink_reader_or_the_setpoint_stream(
     sent, read = [], []
     send, on_attitude = MavlinkLink._send_setpoint, MavlinkLink._on_attitude
     monkeypatch.setattr(PlatformDetector, "detect", slow_detect)
-    monkeypatch.setattr(MavlinkLink, "_send_setpoint", lambda self, v: (sent.append(time.monotonic()), send(self, v)))
+    monkeypatch.setattr(MavlinkLink, "_send_setpoint", lambda self, *a: (sent.append(time.monotonic()), send(self, *a)))
     monkeypatch.setattr(MavlinkLink, "_on_attitude",
                         lambda self, msg, mono: (read.append(time.monotonic()), on_attitude(self, msg, mono)))
     rig = Rig(speedup=1.0)

@@ -342,3 +342,68 @@ def test_on_a_moving_deck_riding_with_its_own_velocity_the_landing_is_detected()
 def test_on_the_deck_without_a_descent_demanded_guided_never_detects_the_landing():
     ap, _ = _ride_turning_deck("own", press_mps=0.0)     # the throttle mix stays high: no land detection
     assert ap.landed_state != LandedState.ON_GROUND
+
+
+ANCHORED = VEL_ONLY & ~0b111      # position offset used too: BODY_NED 0 is where the vehicle is
+
+
+def _ride_square_corner(anchored: bool) -> tuple[Autopilot, float]:
+    """The UAV 0.3 m above a deck driving a 4 m square at 1.3 m/s, 0.2 m behind its centre, descending at 0.6 m/s
+    and catching up at 0.2 m/s over the deck's velocity (what a tracking controller asks for); from 0.15 m above
+    the deck on (the mission's ride), at 10 Hz, the velocity the UAV had 0.15 s before (telemetry and link),
+    velocity only or `anchored`. Contact comes at the deck's first corner. Returns the lean target's maximum
+    before ON_GROUND."""
+    ap = airborne(make("square", v_mps=1.3, square_side_m=4.0, drift_std_mps=0.0), alt=1.0)
+    deck, s = ap.world.deck_pose(), ap.world.vehicle.state
+    v_deck = ap.world.ugv.v_world().copy()
+    u = v_deck[:2] / np.linalg.norm(v_deck[:2])
+    s.p_world = np.array([deck.north - 0.2 * u[0], deck.east - 0.2 * u[1], -deck.height_m - 0.3])
+    s.v_world = v_deck.copy()
+    ap.world.vehicle.reset()
+    lag, history, max_lean = int(round(0.15 / DT)), [], 0.0
+    for i in range(int(round(12.0 / DT))):
+        history.append(ap.world.truth.v_world[:2].copy())
+        if i % 12 == 0:
+            v = history[max(0, len(history) - 1 - lag)]
+            above = -ap.world.truth.p_world[2] - ap.world.deck_pose().height_m
+            if above > 0.15 and not ap.world.contact:
+                ap.set_position_target(vel(float(v[0] + 0.2 * u[0]), float(v[1] + 0.2 * u[1]), 0.6))
+            elif anchored:
+                y = ap.yaw_est()
+                fwd, right = math.cos(y) * v[0] + math.sin(y) * v[1], -math.sin(y) * v[0] + math.cos(y) * v[1]
+                ap.set_position_target(PositionTarget(Frame.BODY_NED, ANCHORED, velocity=(fwd, right, 0.6)))
+            else:
+                ap.set_position_target(vel(float(v[0]), float(v[1]), 0.6))
+        ap.step(DT)
+        if ap.landed_state != LandedState.ON_GROUND:
+            max_lean = max(max_lean, ap.world.vehicle.lean_target_rad)
+    assert ap.world.contact == "deck"
+    return ap, math.degrees(max_lean)
+
+
+def test_riding_an_accelerating_deck_with_velocity_only_guided_winds_the_lean_up():
+    # Velocity only, GUIDED's desired position is the integral of its shaped velocity: on a deck turning a corner
+    # under the carried UAV it falls away from the UAV, and the lean target winds up to ANGLE_MAX (the beyond_paper
+    # sweep's "aborted after touching the deck", 16 of 1522 attempts, all on squares, shuttles or random paths).
+    ap, lean_deg = _ride_square_corner(anchored=False)
+    assert lean_deg > 25.0
+    assert ap.landed_state != LandedState.ON_GROUND
+
+
+def test_riding_an_accelerating_deck_anchored_on_the_uav_the_landing_is_detected():
+    # Position offset 0 in BODY_NED: each setpoint puts GUIDED's position target where the UAV is
+    # (posvelaccel_control_start re-initialises the controller from the present motion, once).
+    ap, lean_deg = _ride_square_corner(anchored=True)
+    assert lean_deg < 14.0
+    assert ap.landed_state == LandedState.ON_GROUND and ap.armed
+
+
+def test_a_position_and_velocity_target_is_shaped_towards_its_position():
+    # ArduCopter's input_pos_vel_accel_NE: the UAV goes to the target position and on with its velocity, instead
+    # of flying the velocity from wherever it is.
+    ap = airborne(make())
+    p0 = ap.world.truth.p_world.copy()
+    target = PositionTarget(Frame.LOCAL_NED, VEL_ONLY & ~0b111, position=(float(p0[0]) + 2.0, float(p0[1]), float(p0[2])),
+                            velocity=(0.0, 0.0, 0.0))
+    run(ap, 8.0, target)
+    assert np.linalg.norm(ap.world.truth.p_world[:2] - (p0[:2] + (2.0, 0.0))) < 0.1

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
+from companion.core.autopilot_profile import ARDUPILOT, PX4
 from companion.core.control import ControlConfig
 from companion.core.geometry import CameraModel, whole_deck_fits_below_m
 from companion.core.mission import (LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, Contact, FinalDescent, Mission,
@@ -205,6 +206,26 @@ def test_in_contact_the_uav_rides_with_its_own_velocity_not_the_estimate_of_a_de
     assert down == MissionConfig().touchdown_press_mps
 
 
+@pytest.mark.parametrize("config, profile, anchored", [("default", ARDUPILOT, True), ("default", PX4, False),
+                                                     ("paper", ARDUPILOT, False)])
+def test_in_contact_the_ride_holds_the_uav_where_it_is_on_an_autopilot_that_takes_it(config, profile, anchored):
+    # mission.touchdown_hold_position (default's): a BODY_NED position offset anchors ArduCopter's GUIDED position
+    # target on the carried UAV, horizontally where it is, vertically the press's distance since contact below it.
+    # PX4 has no such offset; the paper's configuration keeps velocity only.
+    pipeline = Pipeline(load_config(config), State.LANDING, profile)
+    pipeline.mission.m.last_seen_t = 0.0
+    pipeline.mission.m.contact_t = 0.9
+    grass = np.zeros((480, 640, 3), np.uint8)
+    grass[:] = (40, 120, 40)
+    tel = Telemetry(p_local=(0.0, 0.0, -0.5), v_local=(0.9, 0.4, 0.0), range_m=0.2, range_age_s=0.0,
+                    range_min_m=0.2, alt_above_home_m=0.0, armed=True, mode=profile.control_mode,
+                    landed_state=LANDED_IN_AIR)
+    command = pipeline.step(Observation(1.0, tel, grass))
+    assert command.state == State.LANDING and command.v_level is not None
+    press = MissionConfig().touchdown_press_mps
+    assert command.anchor == (pytest.approx((0.0, 0.0, press * 0.1)) if anchored else None)
+
+
 def _deck_in_image(camera: CameraModel, size_m: float, yaw: float, offset: tuple[float, float], roll: float,
                    pitch: float, h: float) -> bool:
     """Project the deck's corners one by one (the definition whole_deck_fits_below_m solves in closed form)."""
@@ -238,3 +259,18 @@ def test_the_fit_height_is_the_lowest_grid_height_where_every_corner_is_in_the_i
         assert h / step == pytest.approx(round(h / step), abs=1e-9)
         assert _deck_in_image(camera, *args, h) and _deck_in_image(camera, *args, 20.0)
         assert h == step or not _deck_in_image(camera, *args, h - step)
+
+
+def test_the_sweep_attempt_that_climbed_off_an_accelerating_deck_lands_when_the_ride_holds_the_uav(tmp_path):
+    # beyond_paper attempt 106 (square path at 1.15 m/s, 50 ms link, camera 95 ms): riding with velocity only,
+    # GUIDED's lean target wound past 15 degrees on the deck, the land detector never agreed and the UAV climbed
+    # off after touchdown_confirm_s. Closed loop, same conditions and seed, both ways.
+    from sitl_mock.lab.sweep import fly_attempt, load_sweep
+
+    sweep = load_sweep("beyond_paper")
+    velocity_only = tmp_path / "velocity_only.yaml"
+    velocity_only.write_text("extends: default\nmission:\n  touchdown_hold_position: false\n")
+    before, _ = fly_attempt(sweep, 106, config=str(velocity_only))
+    assert (before["outcome"], before["detail"]) == ("no_landing", "aborted after touching the deck")
+    after, _ = fly_attempt(sweep, 106)
+    assert after["outcome"] == "landed" and after["touchdown_error_m"] < 0.5      # on the 1 m deck

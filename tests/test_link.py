@@ -16,6 +16,7 @@ import socket
 import statistics
 import time
 
+import numpy as np
 import pytest
 
 from companion.mavlink.connection import ConnectionSpec, LinkError, parse_connection
@@ -496,6 +497,30 @@ def test_guided_takeoff_climbs_then_level_velocity_moves_north_until_the_hold_st
             await sim_seconds(link, 2.0)
             # Stopped: one EKF velocity sample, within five standard deviations of the mock's noise model.
             assert abs(link.local_position.v_ned[0]) < 5 * SensorConfig().ekf_vel_noise_mps
+            link.stop_streaming()
+        finally:
+            link.close()
+
+    run(scenario())
+
+
+def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_becomes_a_velocity_stop(mock):
+    async def scenario():
+        link = await streaming(mock)
+        try:
+            for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(2.0)):
+                assert (await step).accepted
+            await until(lambda: link.local_position.p_ned[2] < -1.8, "the climb to 2 m")
+            link.send_velocity_level(0.0, 0.0, 0.0, anchor=(0.0, 0.0, 0.0))
+            link.stream_setpoints(rate_hz=20.0, hold_s=0.5)
+            await sim_seconds(link, 0.2)
+            guided = mock.autopilot._guided          # what the mock autopilot made of the wire message
+            assert guided.kind == "posvel"
+            # BODY_NED offset 0: the target is where the vehicle was as each setpoint arrived.
+            here = mock.autopilot.p_est()
+            assert np.linalg.norm(guided.p_target[:2] - here[:2]) < 0.1
+            await sim_seconds(link, 0.8)             # past hold_s: the stream sends a velocity-only stop
+            assert mock.autopilot._guided.kind == "vel"
             link.stop_streaming()
         finally:
             link.close()

@@ -89,6 +89,9 @@ class AutopilotProfile:
     default_connection: str = "tcp:127.0.0.1:5760"
     preflight_params: tuple[str, ...] = ()     # read at connect, checked by `parameter_problems`
     params_bit_packed: bool = False            # integer parameters' bytes in PARAM_VALUE's float (PX4)
+    anchors_position: bool = False             # a setpoint can hold the vehicle where it is as it arrives: position
+                                               # offset 0 in the body frame (ArduCopter's BODY_NED: the offset from
+                                               # the vehicle's position), with the velocity
 
     # -- modes -----------------------------------------------------------------------------------------
     def mode_name(self, custom_mode: int) -> str:
@@ -148,6 +151,7 @@ class ArduPilotProfile(AutopilotProfile):
     name: str = "ardupilot"
     autopilot_id: int = MAV_AUTOPILOT_ARDUPILOTMEGA
     control_mode: str = "GUIDED"
+    anchors_position: bool = True
 
     def mode_name(self, custom_mode: int) -> str:
         for name, number in ARDUCOPTER_MODES.items():

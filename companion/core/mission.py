@@ -60,6 +60,12 @@ from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.control import ControlConfig, descent_share, hold_height_vz, landing_vz
 from companion.core.requests import AutopilotRequest, Disarm
 
+# Riding in contact with the position held (touchdown_hold_position), the target is the press's distance since
+# contact below the UAV, up to this many seconds of it: enough to hold the throttle at its lower limit (ArduCopter
+# SITL: ON_GROUND 1.3-1.5 s after contact, against 2.1-3.3 s with velocity only and 2.9-4.6 s with the target
+# level with the UAV), never a target metres under a UAV that is in the air after all.
+PRESS_DISTANCE_MAX_S = 1.0
+
 # MAV_LANDED_STATE values, as the autopilot reports them.
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 MODE_GUIDED = "GUIDED"   # ArduCopter mode names, as the link and the simulator name custom_mode
@@ -100,6 +106,9 @@ class MissionConfig:
     touchdown_velocity_tol_mps: float = 0.3
     touchdown_vz_max_mps: float = 0.2      # contact: vertical speed (EKF) near zero
     touchdown_press_mps: float = 0.6       # after contact, until ON_GROUND: down, so the land detector triggers
+    touchdown_hold_position: bool = False  # riding the deck, the setpoint also holds the vehicle's own position, on
+                                           # an autopilot that takes one (AutopilotProfile.anchors_position): its
+                                           # position target cannot run ahead of the carried vehicle
     touchdown_confirm_s: float = 8.0       # contact without ON_GROUND this long: climb off and land again (the
                                            # real SITL, ship at 1 m/s: ON_GROUND 2.1-4.9 s after contact)
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
@@ -204,6 +213,8 @@ class MissionOutput:
     vz_mps: float | None                    # down velocity; None: send no velocity setpoint
     horizontal: bool                        # whether the horizontal controller runs
     ride: bool = False                      # in contact: fly the deck's velocity, no controller
+    press_down_m: float = 0.0               # riding in contact: the press as a distance, touchdown_press_mps times
+                                            # the time since contact, up to PRESS_DISTANCE_MAX_S of it
     requests: tuple[AutopilotRequest, ...] = ()
     events: tuple[Event, ...] = ()
     lost: bool = False
@@ -380,7 +391,9 @@ class Mission:
                 if c.touchdown_needs_landed_state and x.landed_state != LANDED_ON_GROUND \
                         and not self._land_detector_blind(x):
                     if x.t - m.contact_t < c.touchdown_confirm_s:
-                        return self._out(c.touchdown_press_mps, False, requests, events, ride=True)
+                        press_s = min(x.t - m.contact_t, PRESS_DISTANCE_MAX_S)
+                        return self._out(c.touchdown_press_mps, False, requests, events, ride=True,
+                                         press_down_m=c.touchdown_press_mps * press_s)
                     # The land detector has not agreed (on a moving deck something resets its count): rather than
                     # wait on the deck for ever with the motors running, climb off and land again.
                     m.ready_to_land = False
@@ -520,6 +533,6 @@ class Mission:
             return slow / v0 + (math.sqrt(v0 * v0 + 2.0 * a * fast) - v0) / a
         return slow / v0 + (v1 - v0) / a + (fast - speeding_up) / v1
 
-    def _out(self, vz, horizontal, requests, events, ride: bool = False) -> MissionOutput:
-        return MissionOutput(self.state, vz, horizontal, ride, tuple(r for r in requests if r is not None),
+    def _out(self, vz, horizontal, requests, events, ride: bool = False, press_down_m: float = 0.0) -> MissionOutput:
+        return MissionOutput(self.state, vz, horizontal, ride, press_down_m, tuple(r for r in requests if r is not None),
                              tuple(events), self.m.lost)

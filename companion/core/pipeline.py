@@ -68,6 +68,9 @@ class Command:
     estimate: PlatformEstimate | None = None
     error_level: tuple[float, float] | None = None        # what the controller acted on (fwd, right)
     height: HeightEstimate | None = None
+    anchor: tuple[float, float, float] | None = None    # v_level also holds a position: this offset (forward,
+                                  # right, down m) from the vehicle's own as the setpoint arrives, a position+velocity
+                                  # target (mission.touchdown_hold_position); None: velocity only
 
 
 LANDED_UNKNOWN = 0          # MAV_LANDED_STATE_UNDEFINED: no EXTENDED_SYS_STATE yet
@@ -97,6 +100,7 @@ class Pipeline:
         self.predictor = PlatformPredictor(config.prediction)
         self.controller = HeightAdaptivePI(config.control)
         self.mission = Mission(config.mission, config.control, state, profile)
+        self._anchor_ride = config.mission.touchdown_hold_position and profile.anchors_position
         self._t_prev: float | None = None
         self._last_measurement: Measurement | None = None
         # The final descent's entry height: where the whole deck stops fitting in the view (section 3.3.1),
@@ -197,7 +201,8 @@ class Pipeline:
             v_level = (fwd, right, out.vz_mps)
         yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
         return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
-                       measurement, estimate, error, height)
+                       measurement, estimate, error, height,
+                       anchor=(0.0, 0.0, out.press_down_m) if out.ride and self._anchor_ride else None)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
         """On the deck (from the contact, landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the

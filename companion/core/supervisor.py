@@ -149,6 +149,8 @@ class Decision:
     command: Command | None = None               # the pipeline's, when it ran (for logs and reports)
     transitions: tuple[Transition, ...] = ()
     error_m: float | None = None                 # horizontal distance the controller acted on
+    anchor: tuple[float, float, float] | None = None   # the setpoint also holds this offset from where the
+                                                 # vehicle is (Command.anchor)
 
 
 class Supervisor:
@@ -263,13 +265,13 @@ class Supervisor:
             # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
             if not isinstance(request, Disarm) or self._touched_down:
                 self._out.requests.append(request)
-        setpoint = None
+        setpoint, anchor = None, None
         streaming = self.in_control or claiming or self.profile.keep_streaming(tel.mode, tel.armed)
         if streaming and command.v_level is not None:
-            setpoint = (*command.v_level, command.yaw_rate)
+            setpoint, anchor = (*command.v_level, command.yaw_rate), command.anchor
         elif self.profile.keep_streaming(tel.mode, tel.armed):
             setpoint = (0.0, 0.0, 0.0, 0.0)
-        return self._decision(t, command, setpoint)
+        return self._decision(t, command, setpoint, anchor)
 
     def _claim(self, t: float, mode: str, state: State) -> bool:
         """Whether the companion streams to take control now: on an autopilot that wants the stream running
@@ -444,14 +446,15 @@ class Supervisor:
         self._last_t = -math.inf
 
     def _decision(self, t: float, command: Command | None,
-                  setpoint: tuple[float, float, float, float] | None = None) -> Decision:
+                  setpoint: tuple[float, float, float, float] | None = None,
+                  anchor: tuple[float, float, float] | None = None) -> Decision:
         out, self._out = self._out, _Outbox()
         error = None
         if command is not None and command.error_level is not None and self.in_control:
             error = float(math.hypot(*command.error_level))
         transitions = tuple(e for e in command.events if isinstance(e, Transition)) if command else ()
         return Decision(t, self.state, self.in_control, setpoint, tuple(out.requests), tuple(out.acks),
-                        tuple(out.texts), command, transitions, error)
+                        tuple(out.texts), command, transitions, error, anchor)
 
 
 class _Outbox:

@@ -109,6 +109,10 @@ VELOCITY_YAW_RATE_MASK = (
     | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
     | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 )
+# The same with the position used too: in BODY_NED, an offset from where the vehicle is (ArduCopter).
+ANCHORED_VELOCITY_YAW_RATE_MASK = VELOCITY_YAW_RATE_MASK & ~(
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 
 # Heartbeats that carry an autopilot's id in their autopilot field but do not come from a vehicle.
 _NOT_A_VEHICLE = frozenset({
@@ -223,6 +227,7 @@ def _battery_voltage_v(msg) -> float | None:
 class _Setpoint:
     values: tuple[float, float, float, float]      # forward, right, down (m/s), yaw rate (rad/s)
     t: float                                       # when the application gave it, autopilot time
+    anchor: tuple[float, float, float] | None = None   # also holding this offset from the vehicle (fwd, right, down)
 
 
 def _open_transport(spec: ConnectionSpec, system: int, component: int):
@@ -793,21 +798,26 @@ class MavlinkLink:
         self._transport().mav.named_value_float_send(self._time_boot_ms(), name.encode("ascii", "replace"), value)
 
     # -- setpoints -----------------------------------------------------------------------------------
-    def send_velocity_level(self, v_fwd: float, v_right: float, v_down: float, yaw_rate: float = 0.0) -> None:
+    def send_velocity_level(self, v_fwd: float, v_right: float, v_down: float, yaw_rate: float = 0.0,
+                            anchor: tuple[float, float, float] | None = None) -> None:
         """A velocity setpoint in the level frame (m/s; yaw rate rad/s), which is ArduCopter's BODY_NED.
-        Fire and forget: the autopilot does not ack setpoints."""
+        With an anchor (forward, right, down m) it also holds a position: ArduCopter takes a BODY_NED position as
+        an offset from the vehicle's own when the message arrives (a position+velocity target); only for an
+        autopilot whose profile says `anchors_position`. Fire and forget: setpoints are not acked."""
         values = (v_fwd, v_right, v_down, yaw_rate)
-        if not _finite(*values):
-            raise LinkError(f"send_velocity_level: non-finite setpoint {values}")
+        if not _finite(*values, *(anchor or ())):
+            raise LinkError(f"send_velocity_level: non-finite setpoint {values} anchor {anchor}")
         now = self._now()
-        self._setpoint = _Setpoint(values, now if now is not None else 0.0)
-        self._send_setpoint(values)
+        self._setpoint = _Setpoint(values, now if now is not None else 0.0, anchor)
+        self._send_setpoint(values, anchor)
 
-    def _send_setpoint(self, values: tuple[float, float, float, float]) -> None:
+    def _send_setpoint(self, values: tuple[float, float, float, float],
+                       anchor: tuple[float, float, float] | None = None) -> None:
         v_fwd, v_right, v_down, yaw_rate = values
+        mask = VELOCITY_YAW_RATE_MASK if anchor is None else ANCHORED_VELOCITY_YAW_RATE_MASK
         self._to_autopilot().mav.set_position_target_local_ned_send(
-            self._time_boot_ms(), *self.target, mavlink.MAV_FRAME_BODY_NED, VELOCITY_YAW_RATE_MASK,
-            0.0, 0.0, 0.0, v_fwd, v_right, v_down, 0.0, 0.0, 0.0, 0.0, yaw_rate)
+            self._time_boot_ms(), *self.target, mavlink.MAV_FRAME_BODY_NED, mask,
+            *(anchor or (0.0, 0.0, 0.0)), v_fwd, v_right, v_down, 0.0, 0.0, 0.0, 0.0, yaw_rate)
 
     def stream_setpoints(self, rate_hz: float = 20.0, hold_s: float = 1.0) -> None:
         """Resend the last setpoint at rate_hz (autopilot time) until stop_streaming(), so the autopilot
@@ -832,7 +842,10 @@ class MavlinkLink:
             setpoint, now = self._setpoint, self._now()
             if setpoint is None or now is None:
                 continue
-            self._send_setpoint(setpoint.values if now - setpoint.t <= hold_s else (0.0, 0.0, 0.0, 0.0))
+            if now - setpoint.t <= hold_s:
+                self._send_setpoint(setpoint.values, setpoint.anchor)
+            else:
+                self._send_setpoint((0.0, 0.0, 0.0, 0.0))
 
     # -- commands ------------------------------------------------------------------------------------
     async def _command(self, command: int, *params: float) -> CommandResult:

@@ -57,6 +57,7 @@ LINK_LATENCY_S = 0.02
 SETTLE_S = 2.0               # after the last attempt, so its touchdown and disarm resolve
 HISTORY_S = 1.0              # telemetry kept for pairing; far more than the camera latency
 VELOCITY_AND_YAW_RATE = IGNORE_POS | IGNORE_ACC | IGNORE_YAW
+ANCHORED_VELOCITY_AND_YAW_RATE = IGNORE_ACC | IGNORE_YAW    # a position too: an offset from the vehicle's (link.py)
 _TIME_EPS_S = 1e-9
 
 LOG_COLUMNS = ("t", "state", "error_x", "error_y", "error_z", "target_error_x", "target_error_y", "detected",
@@ -165,7 +166,9 @@ class CommandLink:
             self._queue.append((t + self.latency_s, to_autopilot_request(request, self.profile)))
         if decision.setpoint is not None:
             *velocity, yaw_rate = decision.setpoint
-            target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(velocity),
+            anchor = decision.anchor
+            mask = VELOCITY_AND_YAW_RATE if anchor is None else ANCHORED_VELOCITY_AND_YAW_RATE
+            target = PositionTarget(Frame.BODY_NED, mask, position=anchor or (0.0, 0.0, 0.0), velocity=tuple(velocity),
                                     yaw_rate=yaw_rate)
             self._queue.append((t + self.latency_s, target))
 

@@ -311,6 +311,10 @@ class Autopilot:
             # setpoint takes over once airborne.
             self._pending = g
             return
+        if "posvel" in (g.kind, g_prev.kind) and g.kind != g_prev.kind and g_prev.kind != "takeoff":
+            # A new GUIDED submode: pva_control_start initialises the position controller. (Only changes to and
+            # from position+velocity are modelled: the companion's velocity stream never changes submode.)
+            self.world.vehicle.restart_controller()
         self._guided = g
 
     def _parse_target(self, target: PositionTarget) -> _Guided:
@@ -415,8 +419,9 @@ class Autopilot:
     def _control(self, dt: float) -> VehicleCommand:
         if not self.armed:
             return VehicleCommand()
+        p_sp = None
         if self.mode == Mode.GUIDED:
-            v, yaw_rate = self._guided_control(dt)
+            v, yaw_rate, p_sp = self._guided_control(dt)
         elif self.mode in (Mode.LOITER, Mode.BRAKE):
             v, yaw_rate = self._hold(self._hold_p), 0.0
         elif self.mode == Mode.LAND:
@@ -429,7 +434,7 @@ class Autopilot:
         if self.land_complete and not taking_off:
             # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
             return VehicleCommand(motors_on=True, ground_idle=True)
-        return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off)
+        return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off, p_world_sp=p_sp)
 
     def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:
         c = self.config
@@ -443,14 +448,17 @@ class Autopilot:
         v[2] = min(max(v[2], -c.rtl_climb_mps), c.land_speed_high_mps)
         return v
 
-    def _guided_control(self, dt: float) -> tuple[np.ndarray, float]:
+    def _guided_control(self, dt: float) -> tuple[np.ndarray, float, tuple[float, float] | None]:
+        """GUIDED's velocity target, yaw rate, and for a position+velocity target on the ArduCopter airframe its
+        horizontal position (true frame), which that airframe's controller shapes its desired position towards
+        (posvelaccel_control_run); other airframes have no such controller and hold it with a P term here."""
         c, g = self.config, self._guided
         if g.kind == "takeoff":
             if self._pending is not None and not self.land_complete:
                 self._guided, self._pending = self._pending, None
                 return self._guided_control(dt)
             if self.t - g.takeoff_start < c.spool_up_s:
-                return np.zeros(3), 0.0
+                return np.zeros(3), 0.0, None
             self.land_complete = False
             p = self.p_est()
             dz = g.p_target[2] - p[2]
@@ -463,12 +471,13 @@ class Autopilot:
             # 1.2-2.3 m past the lift-off at 4 m/s.
             v = np.zeros(3)
             v[2] = -min(c.takeoff_climb_mps, max(0.0, -dz * c.pos_gain_per_s)) if dz < 0 else 0.0
-            return v, 0.0
+            return v, 0.0, None
         self._pending = None
         timed_out = g.kind in ("vel", "posvel") and self.t - g.stamp > c.guided_timeout_s
         if timed_out and not self._guided_timed_out:
             self.failsafes.append((self.t, "GUID_TIMEOUT: stopped"))
         self._guided_timed_out = timed_out
+        p_sp = None
         if timed_out:
             v = np.zeros(3)            # GUID_TIMEOUT: the velocity target is zeroed
             yaw_rate = 0.0
@@ -478,12 +487,16 @@ class Autopilot:
             elif g.kind == "posvel":
                 g.p_target = g.p_target + g.v_target * dt   # the target moves with its velocity
                 v = self._hold(g.p_target, g.v_target)
+                if self.world.vehicle.shapes_position_target:
+                    true_minus_est = self.world.vehicle.state.p_world[:2] - self.p_est()[:2]
+                    p_sp = (float(g.p_target[0] + true_minus_est[0]), float(g.p_target[1] + true_minus_est[1]))
+                    v[:2] = g.v_target[:2]
             else:
                 v = self._hold(g.p_target)
             yaw_rate = g.yaw_rate
         if g.yaw_target is not None:
             yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
-        return v, yaw_rate
+        return v, yaw_rate, p_sp
 
     def _height_above_surface(self) -> float:
         r = self.world.sensors.range

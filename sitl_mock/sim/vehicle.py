@@ -141,6 +141,8 @@ class VehicleCommand:
     ground_idle: bool = False      # landed: the autopilot holds its controller reset (make_safe_ground_handling)
     takeoff: bool = False          # a GUIDED takeoff's shaping (takeoff.cpp), as measured on the real SITL: the
                                    # horizontal stop at the lean angle's acceleration, the climb at PILOT_ACCEL_Z
+    p_world_sp: tuple[float, float] | None = None   # GUIDED position+velocity: the horizontal position target
+                                   # (true frame) the desired position is shaped towards; v_world_sp its velocity
 
 
 @dataclass
@@ -229,9 +231,18 @@ class _ArduCopterControl:
         self.integ = [0.0, 0.0]
         self.limited = (0.0, 0.0)        # the demand the lean angle limit cut, for the integrator's anti-windup
         self.first = True
+        self.accel_target = (0.0, 0.0)   # the lean-limited acceleration demand of the last step (m/s^2)
         self.att_target = [0.0, 0.0]     # attitude target and the body's tilt, as horizontal thrust (m/s^2)
         self.thrust = [0.0, 0.0]
         self.taking_off = False
+
+    def restart(self, s: VehicleState) -> None:
+        """A GUIDED submode change (pva_control_start -> init_NE_controller, init_U_controller): the desired
+        state starts again from the vehicle's, and the integrator takes the acceleration demanded last, so the
+        lean asked for carries on but no position or velocity error is left."""
+        self._shape_from(s)
+        self.integ = list(self.accel_target)
+        self.first = True
 
     def _shape_from(self, s: VehicleState | None) -> None:
         """The input shaping starts from the vehicle's present motion with no desired acceleration."""
@@ -243,8 +254,10 @@ class _ArduCopterControl:
         self.vz_des, self.az_des = v[2], 0.0
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False) -> tuple[np.ndarray, tuple]:
-        """The world acceleration and the horizontal thrust that tilts the body."""
+             takeoff: bool = False, p_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
+        """The world acceleration and the horizontal thrust that tilts the body. With a position target
+        (GUIDED position+velocity, input_pos_vel_accel_NE_m) the desired position is shaped towards it; without
+        one (velocity only) it is the integral of the shaped velocity, whatever the vehicle does."""
         c = self.c
         if self.taking_off and not takeoff:
             # The takeoff handed over (a setpoint, its end): ArduCopter starts the new submode's shaping from the
@@ -257,11 +270,17 @@ class _ArduCopterControl:
         for i in (0, 1):
             pd[i] += vd[i] * dt + 0.5 * ad[i] * dt * dt
             vd[i] += ad[i] * dt
-        an, ae = _sqrt_controller_2d(v_sp[0] - vd[0], v_sp[1] - vd[1], jerk / a_max, jerk, dt)
-        if v_sp[0] == 0.0 and v_sp[1] == 0.0:
+        vt_n, vt_e = float(v_sp[0]), float(v_sp[1])
+        if p_sp is not None:
+            # shape_pos_vel_accel_xy: a velocity towards the target position (KPv = jerk / 2 accel, its second-order
+            # limit half the acceleration), added to the target's own velocity.
+            corr = _sqrt_controller_2d(p_sp[0] - pd[0], p_sp[1] - pd[1], 0.5 * jerk / a_max, 0.5 * a_max, dt)
+            vt_n, vt_e = vt_n + corr[0], vt_e + corr[1]
+        an, ae = _sqrt_controller_2d(vt_n - vd[0], vt_e - vd[1], jerk / a_max, jerk, dt)
+        if vt_n == 0.0 and vt_e == 0.0:
             an, ae = _limit_length(an, ae, a_max)
         else:
-            an, ae = _limit_corner(v_sp[0], v_sp[1], an, ae, a_max)
+            an, ae = _limit_corner(vt_n, vt_e, an, ae, a_max)
         dn, de = _limit_length(an - ad[0], ae - ad[1], jerk * dt)
         ad[0] += dn
         ad[1] += de
@@ -295,6 +314,7 @@ class _ArduCopterControl:
         # The lean angle limit (limit_accel_xy), then the attitude: target with ATC_INPUT_TC, body behind it.
         lim_n, lim_e = _limit_corner(vd[0], vd[1], dem_n, dem_e, self.lean_accel_max)
         self.limited = (dem_n, dem_e) if (lim_n, lim_e) != (dem_n, dem_e) else (0.0, 0.0)
+        self.accel_target = (lim_n, lim_e)
         k = min(1.0, dt / c.ATC_INPUT_TC)
         self.att_target[0] += (lim_n - self.att_target[0]) * k
         self.att_target[1] += (lim_e - self.att_target[1]) * k
@@ -324,7 +344,7 @@ class _FirstOrderControl:
         pass                                   # no memory beyond the vehicle's own state
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False) -> tuple[np.ndarray, tuple]:
+             takeoff: bool = False, p_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
         c = self.c
         a = np.zeros(3)
         a[:2] = (c.gain * v_sp[:2] - s.v_world[:2]) / c.tau_s
@@ -352,12 +372,20 @@ class Multicopter:
         else:
             self._control = _FirstOrderControl(config.first_order)
             self._attitude_tau_s = config.first_order.attitude_tau_s
+        # Whether the controller takes a horizontal position target (VehicleCommand.p_world_sp) itself.
+        self.shapes_position_target = config.model == "arducopter"
         self.reset()
 
     def reset(self) -> None:
         """The autopilot's controller starts again from the vehicle's present motion (at lift-off)."""
         self._control.reset(self.state)
         self.lean_target_rad = 0.0
+
+    def restart_controller(self) -> None:
+        """GUIDED changed between velocity and position+velocity targets: ArduCopter initialises its position
+        controller from the present motion (the first-order airframe has nothing to initialise)."""
+        if isinstance(self._control, _ArduCopterControl):
+            self._control.restart(self.state)
 
     def _setpoint(self, cmd: VehicleCommand) -> np.ndarray:
         c = self.config
@@ -373,7 +401,7 @@ class Multicopter:
             self._control.reset(self.state)
             self.lean_target_rad = 0.0
             return np.array([0.0, 0.0, GRAVITY_MPS2]), (0.0, 0.0)   # unpowered: falls
-        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world, cmd.takeoff)
+        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world, cmd.takeoff, cmd.p_world_sp)
         self.lean_target_rad = math.atan2(math.hypot(thrust_xy[0], thrust_xy[1]), GRAVITY_MPS2)
         return a, thrust_xy
 
