@@ -8,3 +8,40 @@ def test_one_cycle_over_the_wire_lands_on_the_moving_platform():
     assert ok, summary + "\n" + "\n".join(lines[-30:])
     assert summary.startswith("demo OK: 1/1 landed on the platform, 0 re-localizations")
     assert any("LANDING -> LANDED: touchdown" in line for line in lines)
+
+
+def test_a_demo_stopped_by_sigterm_stops_the_companion_it_started():
+    # Killed by SIGTERM's default action, `sitl-mock demo` used to leave its companion running: on the real SITL
+    # that orphan kept reconnecting to SERIAL0, the SITL's only slot for the next demo's companion.
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    demo = subprocess.Popen([sys.executable, "-m", "sitl_mock.cli", "demo", "--cycles", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in demo.stdout:
+            if "sitl-mock demo: starting" in line:
+                break
+        children_file = f"/proc/{demo.pid}/task/{demo.pid}/children"
+        deadline = time.monotonic() + 30.0
+        children: list[int] = []
+        while not children and time.monotonic() < deadline:
+            children = [int(p) for p in open(children_file).read().split()]
+            time.sleep(0.05)
+        assert children, "the demo started no companion process"
+        demo.send_signal(signal.SIGTERM)
+        assert demo.wait(timeout=30.0) == 128 + signal.SIGTERM
+        for pid in children:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                continue
+            # Still there: a zombie is only waiting for its parent's exit to be reaped by init.
+            state = open(f"/proc/{pid}/stat").read().split(")")[-1].split()[0]
+            assert state == "Z", f"companion {pid} still running after the demo's exit"
+    finally:
+        if demo.poll() is None:
+            demo.kill()

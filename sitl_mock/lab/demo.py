@@ -101,12 +101,14 @@ def run_demo(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, tim
     runner.start()
     command = companion_command(port, runner.frame_address, cycles, log_dir, config)
     echo("sitl-mock demo: starting " + " ".join(command[2:]))
-    mission = None
+    mission = companion = None
     try:
         companion = CompanionProcess(command, echo)
         code = companion.wait(timeout_s)
         mission = companion.mission
     finally:
+        if companion is not None:
+            companion.kill()           # stopped early (SIGTERM, ^C): not left flying on
         runner.stop()
         if own_dir is not None:
             own_dir.cleanup()
