@@ -407,3 +407,17 @@ def test_a_position_and_velocity_target_is_shaped_towards_its_position():
                             velocity=(0.0, 0.0, 0.0))
     run(ap, 8.0, target)
     assert np.linalg.norm(ap.world.truth.p_world[:2] - (p0[:2] + (2.0, 0.0))) < 0.1
+
+
+def test_a_position_velocity_and_acceleration_target_moves_on_with_its_acceleration():
+    # posvelaccel: the target's velocity grows with its acceleration between setpoints (update_pos_vel_accel_xy),
+    # and the airframe follows it: 0.5 m/s^2 for 3 s from rest is 1.5 m/s and 2.25 m.
+    ap = airborne(make())
+    p0 = ap.world.truth.p_world.copy()
+    ap.set_position_target(PositionTarget(Frame.LOCAL_NED, VEL_ONLY & ~0b111_000_111,
+                                          position=tuple(float(x) for x in ap.p_est()), velocity=(0.0, 0.0, 0.0),
+                                          acceleration=(0.5, 0.0, 0.0)))
+    run(ap, 3.0)
+    assert ap._guided.v_target[0] == pytest.approx(1.5, abs=0.01)
+    assert ap.world.truth.v_world[0] == pytest.approx(1.5, abs=0.3)
+    assert ap.world.truth.p_world[0] - p0[0] == pytest.approx(2.25, abs=0.5)

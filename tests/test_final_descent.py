@@ -223,7 +223,7 @@ def test_in_contact_the_ride_holds_the_uav_where_it_is_on_an_autopilot_that_take
     command = pipeline.step(Observation(1.0, tel, grass))
     assert command.state == State.LANDING and command.v_level is not None
     press = MissionConfig().touchdown_press_mps
-    assert command.anchor == (pytest.approx((0.0, 0.0, press * 0.1)) if anchored else None)
+    assert (command.anchor.offset if command.anchor else None) == (pytest.approx((0.0, 0.0, press * 0.1)) if anchored else None)
 
 
 def _deck_in_image(camera: CameraModel, size_m: float, yaw: float, offset: tuple[float, float], roll: float,

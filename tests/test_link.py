@@ -23,6 +23,7 @@ from companion.mavlink.connection import ConnectionSpec, LinkError, parse_connec
 from companion.mavlink.link import CommandTimeout, EkfStatus, MavlinkLink
 from companion.mavlink.telemetry import Attitude, History, interpolate_attitude, nearest_reading, rangefinder_reading
 from companion.mavlink.timeline import Timeline
+from companion.core.pipeline import Anchor
 from companion.core.requests import Takeoff
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -511,7 +512,7 @@ def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_beco
             for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(2.0)):
                 assert (await step).accepted
             await until(lambda: link.local_position.p_ned[2] < -1.8, "the climb to 2 m")
-            link.send_velocity_level(0.0, 0.0, 0.0, anchor=(0.0, 0.0, 0.0))
+            link.send_velocity_level(0.0, 0.0, 0.0, anchor=Anchor())
             link.stream_setpoints(rate_hz=20.0, hold_s=0.5)
             await sim_seconds(link, 0.2)
             guided = mock.autopilot._guided          # what the mock autopilot made of the wire message

@@ -55,6 +55,14 @@ class Observation:
 
 
 @dataclass(frozen=True)
+class Anchor:
+    """What a setpoint holds besides its velocity (mission.touchdown_hold_position): a position, as an offset from
+    the vehicle's own when the setpoint arrives (forward, right, down m: ArduCopter's BODY_NED position)."""
+
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class Command:
     t: float
     state: State
@@ -68,9 +76,8 @@ class Command:
     estimate: PlatformEstimate | None = None
     error_level: tuple[float, float] | None = None        # what the controller acted on (fwd, right)
     height: HeightEstimate | None = None
-    anchor: tuple[float, float, float] | None = None    # v_level also holds a position: this offset (forward,
-                                  # right, down m) from the vehicle's own as the setpoint arrives, a position+velocity
-                                  # target (mission.touchdown_hold_position); None: velocity only
+    anchor: Anchor | None = None  # v_level also holds a position (a position+velocity target,
+                                  # mission.touchdown_hold_position); None: velocity only
 
 
 LANDED_UNKNOWN = 0          # MAV_LANDED_STATE_UNDEFINED: no EXTENDED_SYS_STATE yet
@@ -178,7 +185,7 @@ class Pipeline:
         error = self._target_error(estimate, tel) if out.horizontal else None
         if (out.state == State.RELOCALIZING and not out.horizontal) or out.state == State.LANDED or out.vz_mps is None:
             self.controller.reset()
-        v_level = None
+        v_level = anchor = None
         if out.vz_mps is not None:
             fwd = right = 0.0
             if out.ride:
@@ -189,6 +196,8 @@ class Pipeline:
                 if v_ride is not None:
                     fwd, right, _ = world_to_level(np.array([v_ride[0], v_ride[1], 0.0]), tel.yaw)
                     fwd, right = float(fwd), float(right)
+                if self._anchor_ride:
+                    anchor = Anchor((0.0, 0.0, out.press_down_m))
             elif error is not None:
                 z = height.height_m if height else c.control.tracking_height_m
                 fwd, right = self.controller.step(error, z, dt)
@@ -201,8 +210,7 @@ class Pipeline:
             v_level = (fwd, right, out.vz_mps)
         yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
         return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
-                       measurement, estimate, error, height,
-                       anchor=(0.0, 0.0, out.press_down_m) if out.ride and self._anchor_ride else None)
+                       measurement, estimate, error, height, anchor)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
         """On the deck (from the contact, landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the

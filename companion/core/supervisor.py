@@ -38,7 +38,7 @@ from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.config import CoreConfig, require_positive
 from companion.core.cycle_mission import CycleMission
 from companion.core.mission import LANDED_ON_GROUND, PlatformLost, Signal, State, Transition
-from companion.core.pipeline import Command, Observation, Pipeline, Telemetry, initial_state
+from companion.core.pipeline import Anchor, Command, Observation, Pipeline, Telemetry, initial_state
 from companion.core.requests import AutopilotRequest, Disarm, SetMode
 
 # Modes the companion may leave the vehicle in when it stops commanding. RTL is not among them: ArduCopter's
@@ -149,8 +149,7 @@ class Decision:
     command: Command | None = None               # the pipeline's, when it ran (for logs and reports)
     transitions: tuple[Transition, ...] = ()
     error_m: float | None = None                 # horizontal distance the controller acted on
-    anchor: tuple[float, float, float] | None = None   # the setpoint also holds this offset from where the
-                                                 # vehicle is (Command.anchor)
+    anchor: Anchor | None = None                 # what the setpoint also holds (Command.anchor)
 
 
 class Supervisor:
@@ -447,7 +446,7 @@ class Supervisor:
 
     def _decision(self, t: float, command: Command | None,
                   setpoint: tuple[float, float, float, float] | None = None,
-                  anchor: tuple[float, float, float] | None = None) -> Decision:
+                  anchor: Anchor | None = None) -> Decision:
         out, self._out = self._out, _Outbox()
         error = None
         if command is not None and command.error_level is not None and self.in_control:

@@ -59,7 +59,7 @@ from companion.mavlink.signing import (Signing, SigningState, UNITS_PER_S, signa
 from companion.mavlink.timeline import Timeline
 from companion.core.autopilot_profile import AutopilotProfile, profile_for
 from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
-from companion.core.pipeline import Telemetry
+from companion.core.pipeline import Anchor, Telemetry
 
 # mavutil picks its dialect, and so MAVLink 1 or 2, from this variable when it is imported.
 os.environ["MAVLINK20"] = "1"
@@ -227,7 +227,7 @@ def _battery_voltage_v(msg) -> float | None:
 class _Setpoint:
     values: tuple[float, float, float, float]      # forward, right, down (m/s), yaw rate (rad/s)
     t: float                                       # when the application gave it, autopilot time
-    anchor: tuple[float, float, float] | None = None   # also holding this offset from the vehicle (fwd, right, down)
+    anchor: Anchor | None = None                   # also holding a position
 
 
 def _open_transport(spec: ConnectionSpec, system: int, component: int):
@@ -799,25 +799,24 @@ class MavlinkLink:
 
     # -- setpoints -----------------------------------------------------------------------------------
     def send_velocity_level(self, v_fwd: float, v_right: float, v_down: float, yaw_rate: float = 0.0,
-                            anchor: tuple[float, float, float] | None = None) -> None:
+                            anchor: Anchor | None = None) -> None:
         """A velocity setpoint in the level frame (m/s; yaw rate rad/s), which is ArduCopter's BODY_NED.
-        With an anchor (forward, right, down m) it also holds a position: ArduCopter takes a BODY_NED position as
-        an offset from the vehicle's own when the message arrives (a position+velocity target); only for an
-        autopilot whose profile says `anchors_position`. Fire and forget: setpoints are not acked."""
+        With an anchor it also holds a position: ArduCopter takes a BODY_NED position as an offset from the
+        vehicle's own when the message arrives (a position+velocity target); only for an autopilot whose profile
+        says `anchors_position`. Fire and forget: setpoints are not acked."""
         values = (v_fwd, v_right, v_down, yaw_rate)
-        if not _finite(*values, *(anchor or ())):
+        if not _finite(*values, *(anchor.offset if anchor else ())):
             raise LinkError(f"send_velocity_level: non-finite setpoint {values} anchor {anchor}")
         now = self._now()
         self._setpoint = _Setpoint(values, now if now is not None else 0.0, anchor)
         self._send_setpoint(values, anchor)
 
-    def _send_setpoint(self, values: tuple[float, float, float, float],
-                       anchor: tuple[float, float, float] | None = None) -> None:
+    def _send_setpoint(self, values: tuple[float, float, float, float], anchor: Anchor | None = None) -> None:
         v_fwd, v_right, v_down, yaw_rate = values
         mask = VELOCITY_YAW_RATE_MASK if anchor is None else ANCHORED_VELOCITY_YAW_RATE_MASK
         self._to_autopilot().mav.set_position_target_local_ned_send(
             self._time_boot_ms(), *self.target, mavlink.MAV_FRAME_BODY_NED, mask,
-            *(anchor or (0.0, 0.0, 0.0)), v_fwd, v_right, v_down, 0.0, 0.0, 0.0, 0.0, yaw_rate)
+            *(anchor.offset if anchor else (0.0, 0.0, 0.0)), v_fwd, v_right, v_down, 0.0, 0.0, 0.0, 0.0, yaw_rate)
 
     def stream_setpoints(self, rate_hz: float = 20.0, hold_s: float = 1.0) -> None:
         """Resend the last setpoint at rate_hz (autopilot time) until stop_streaming(), so the autopilot

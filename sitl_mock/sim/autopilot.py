@@ -162,6 +162,7 @@ class _Guided:
     kind: str = "pos"                     # "pos", "vel", "posvel", "takeoff"
     p_target: np.ndarray | None = None    # local NED
     v_target: np.ndarray | None = None    # local NED
+    a_target: np.ndarray | None = None    # local NED; position+velocity targets only (posvelaccel)
     yaw_target: float | None = None
     yaw_rate: float = 0.0
     stamp: float = 0.0                    # when the last setpoint arrived
@@ -323,8 +324,10 @@ class Autopilot:
         if target.frame not in tuple(Frame):
             return _Guided(p_target=self.p_est(), stamp=self.t)
         m = target.type_mask
-        use_pos = (m & IGNORE_POS) != IGNORE_POS
-        use_vel = (m & IGNORE_VEL) != IGNORE_VEL
+        # ArduCopter: any of a vector's ignore bits ignores all of it (MAVLINK_SET_POS_TYPE_MASK_*_IGNORE).
+        use_pos = not m & IGNORE_POS
+        use_vel = not m & IGNORE_VEL
+        use_acc = not m & IGNORE_ACC
         body = target.frame in (Frame.BODY_NED, Frame.BODY_OFFSET_NED)
         offset = target.frame != Frame.LOCAL_NED
         yaw = self.yaw_est()
@@ -341,6 +344,8 @@ class Autopilot:
         if use_vel:
             g.v_target = to_local(target.velocity)
         g.kind = "posvel" if use_pos and use_vel else "pos" if use_pos else "vel" if use_vel else "pos"
+        if g.kind == "posvel" and use_acc:
+            g.a_target = to_local(target.acceleration)
         if not use_pos and not use_vel:   # acceleration-only: not modelled, stop safely
             g.p_target = self.p_est()
         if not m & IGNORE_YAW:
@@ -448,10 +453,11 @@ class Autopilot:
         v[2] = min(max(v[2], -c.rtl_climb_mps), c.land_speed_high_mps)
         return v
 
-    def _guided_control(self, dt: float) -> tuple[np.ndarray, float, tuple[float, float] | None]:
+    def _guided_control(self, dt: float) -> tuple[np.ndarray, float, tuple[float, float, float, float] | None]:
         """GUIDED's velocity target, yaw rate, and for a position+velocity target on the ArduCopter airframe its
-        horizontal position (true frame), which that airframe's controller shapes its desired position towards
-        (posvelaccel_control_run); other airframes have no such controller and hold it with a P term here."""
+        horizontal position (true frame) and acceleration, which that airframe's controller shapes its desired
+        state towards (posvelaccel_control_run); other airframes have no such controller and hold the position
+        with a P term here."""
         c, g = self.config, self._guided
         if g.kind == "takeoff":
             if self._pending is not None and not self.land_complete:
@@ -485,11 +491,15 @@ class Autopilot:
             if g.kind == "vel":
                 v = g.v_target.copy()
             elif g.kind == "posvel":
-                g.p_target = g.p_target + g.v_target * dt   # the target moves with its velocity
+                # The target moves on with its velocity and acceleration (update_pos_vel_accel_xy).
+                a = g.a_target if g.a_target is not None else np.zeros(3)
+                g.p_target = g.p_target + g.v_target * dt + 0.5 * a * dt * dt
+                g.v_target = g.v_target + a * dt
                 v = self._hold(g.p_target, g.v_target)
                 if self.world.vehicle.shapes_position_target:
                     true_minus_est = self.world.vehicle.state.p_world[:2] - self.p_est()[:2]
-                    p_sp = (float(g.p_target[0] + true_minus_est[0]), float(g.p_target[1] + true_minus_est[1]))
+                    p_sp = (float(g.p_target[0] + true_minus_est[0]), float(g.p_target[1] + true_minus_est[1]),
+                            float(a[0]), float(a[1]))
                     v[:2] = g.v_target[:2]
             else:
                 v = self._hold(g.p_target)

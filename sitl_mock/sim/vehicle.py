@@ -141,8 +141,9 @@ class VehicleCommand:
     ground_idle: bool = False      # landed: the autopilot holds its controller reset (make_safe_ground_handling)
     takeoff: bool = False          # a GUIDED takeoff's shaping (takeoff.cpp), as measured on the real SITL: the
                                    # horizontal stop at the lean angle's acceleration, the climb at PILOT_ACCEL_Z
-    p_world_sp: tuple[float, float] | None = None   # GUIDED position+velocity: the horizontal position target
-                                   # (true frame) the desired position is shaped towards; v_world_sp its velocity
+    p_world_sp: tuple[float, float, float, float] | None = None   # GUIDED position+velocity: the horizontal
+                                   # position target (true frame) the desired position is shaped towards and its
+                                   # acceleration (north, east, a_north, a_east); v_world_sp its velocity
 
 
 @dataclass
@@ -254,7 +255,8 @@ class _ArduCopterControl:
         self.vz_des, self.az_des = v[2], 0.0
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False, p_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
+             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None
+             ) -> tuple[np.ndarray, tuple]:
         """The world acceleration and the horizontal thrust that tilts the body. With a position target
         (GUIDED position+velocity, input_pos_vel_accel_NE_m) the desired position is shaped towards it; without
         one (velocity only) it is the integral of the shaped velocity, whatever the vehicle does."""
@@ -281,6 +283,8 @@ class _ArduCopterControl:
             an, ae = _limit_length(an, ae, a_max)
         else:
             an, ae = _limit_corner(vt_n, vt_e, an, ae, a_max)
+        if p_sp is not None:               # shape_vel_accel_xy: the input acceleration added after the limit
+            an, ae = an + p_sp[2], ae + p_sp[3]
         dn, de = _limit_length(an - ad[0], ae - ad[1], jerk * dt)
         ad[0] += dn
         ad[1] += de
@@ -344,7 +348,8 @@ class _FirstOrderControl:
         pass                                   # no memory beyond the vehicle's own state
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False, p_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
+             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None
+             ) -> tuple[np.ndarray, tuple]:
         c = self.c
         a = np.zeros(3)
         a[:2] = (c.gain * v_sp[:2] - s.v_world[:2]) / c.tau_s
