@@ -298,15 +298,15 @@ def _json_safe(value):
     return value
 
 
-def _exit_on_sigterm() -> None:
-    """SIGTERM (kill, a supervisor stopping the demo) exits through Python, so the demo's cleanup stops the
-    processes it started: killed by the default action, it left its companion running, which then held the next
-    SITL's only SERIAL0 client slot."""
+def exit_on_sigterm() -> None:
+    """SIGTERM (kill, a supervisor or a cluster's scheduler) exits through Python, so cleanup runs: the demo
+    stops the processes it started (killed by the default action, it left its companion running, which then held
+    the next SITL's only SERIAL0 client slot), a sweep writes the rows it has not yet flushed."""
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    _exit_on_sigterm()
+    exit_on_sigterm()
     if args.ardupilot is None:
         from sitl_mock.lab.demo import main as demo_main
         return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim",

@@ -268,3 +268,29 @@ def test_compare_refuses_attempts_flown_in_other_conditions(pool_rows):
     other = [{**r, "v_mps": r["v_mps"] + 0.1} for r in pool_rows]
     with pytest.raises(ValueError, match="v_mps differs"):
         comparison_lines(pool_rows, other, "a", "b")
+
+
+def test_a_sweep_stopped_by_sigterm_keeps_every_row_it_flew(tmp_path):
+    # The store writes every 5 s; killed by SIGTERM's default action (a cluster's scheduler, `kill`) the sweep
+    # lost what came since. Two workers finish attempts 1 and 2 within 5 s of each other: the second one is
+    # only in memory when the progress line for it appears.
+    import signal
+    import subprocess
+    import sys
+
+    path = _write_sweep(tmp_path / "four.yaml", {**SMALL, "attempts": 4})
+    out = tmp_path / "rows.csv"
+    run = subprocess.Popen([sys.executable, "-m", "sitl_mock.cli", "sweep", "run", path, "--out", str(out),
+                            "--jobs", "2"], stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []
+        for line in run.stderr:
+            seen.append(line)
+            if " 2/4 " in line:
+                break
+        run.send_signal(signal.SIGTERM)
+        assert run.wait(timeout=60.0) == 128 + signal.SIGTERM, "".join(seen)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert len(read_rows(out)) >= 2

@@ -60,6 +60,7 @@ def _error(message: str, status: int = 2) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from sitl_mock.cli import exit_on_sigterm
     from sitl_mock.lab import sweep as sw
     from sitl_mock.lab.sweep_store import ResultStore, default_results_path
 
@@ -74,6 +75,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except OSError as exc:
         return _error(f"{exc.filename}: {exc.strerror or exc}", 1)
     already = len(store.attempts() & set(range(1, spec.attempts + 1)))
+    exit_on_sigterm()                   # stopped by a scheduler: the rows flown so far are kept
     executor = sw.choose_executor(args.jobs, args.address)
     workers = f"{args.jobs} processes" if args.jobs else (
         f"Ray at {args.address}" if args.address else "Ray on this machine" if executor == "ray"
@@ -85,6 +87,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         flown = sw.run_sweep(spec, store, executor, args.jobs, args.address, progress)
     except KeyboardInterrupt:
         return _error(f"interrupted; {len(store.attempts())} rows in {out}; the same command resumes", 130)
+    except SystemExit as stop:                   # SIGTERM (exit_on_sigterm)
+        return _error(f"stopped; {len(store.attempts())} rows in {out}; the same command resumes", stop.code)
     except RuntimeError as exc:
         return _error(str(exc), 1)
     done = [r for r in store.rows if r["attempt"] <= spec.attempts]
