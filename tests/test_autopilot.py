@@ -308,20 +308,36 @@ def _ride_turning_deck(ride: str, press_mps: float = 0.6) -> tuple[Autopilot, fl
     (`press_mps` once on the deck) and horizontally either its own velocity (`own`, which the deck gives it)
     or none (`still`: a world position)."""
     ap = airborne(make("circular", v_mps=1.0, w_radps=0.1, drift_std_mps=0.0), alt=1.0)
-    deck, s = ap.world.deck_pose(), ap.world.vehicle.state
-    s.p_world = np.array([deck.north, deck.east, -deck.height_m - 0.3])
-    s.v_world = ap.world.ugv.v_world().copy()
-    ap.world.vehicle.reset()
-    max_lean = 0.0
-    for i in range(int(round(8.0 / DT))):
+    _place_above_deck(ap, behind_m=0.0)
+
+    def send(i: int) -> None:
         if i % 12 == 0:
             v = ap.world.truth.v_world[:2] if ride == "own" else (0.0, 0.0)
             ap.set_position_target(vel(float(v[0]), float(v[1]), press_mps if ap.world.contact else 0.6))
+    return ap, _fly_onto_deck(ap, 8.0, send)
+
+
+def _place_above_deck(ap: Autopilot, behind_m: float) -> np.ndarray:
+    """The UAV 0.3 m above the deck, behind_m behind its centre, moving with it; the deck's heading (unit vector)."""
+    deck, s = ap.world.deck_pose(), ap.world.vehicle.state
+    v_deck = ap.world.ugv.v_world().copy()
+    u = v_deck[:2] / np.linalg.norm(v_deck[:2])
+    s.p_world = np.array([deck.north - behind_m * u[0], deck.east - behind_m * u[1], -deck.height_m - 0.3])
+    s.v_world = v_deck
+    ap.world.vehicle.reset()
+    return u
+
+
+def _fly_onto_deck(ap: Autopilot, seconds: float, before_step) -> float:
+    """Step `seconds`, calling before_step(i) before each step; the lean target's maximum before ON_GROUND (deg)."""
+    max_lean = 0.0
+    for i in range(int(round(seconds / DT))):
+        before_step(i)
         ap.step(DT)
         if ap.landed_state != LandedState.ON_GROUND:
             max_lean = max(max_lean, ap.world.vehicle.lean_target_rad)
     assert ap.world.contact == "deck"
-    return ap, math.degrees(max_lean)
+    return math.degrees(max_lean)
 
 
 def test_on_a_moving_deck_a_lean_request_above_15_degrees_keeps_the_landing_from_being_detected():
@@ -354,14 +370,10 @@ def _ride_square_corner(anchored: bool) -> tuple[Autopilot, float]:
     velocity only or `anchored`. Contact comes at the deck's first corner. Returns the lean target's maximum
     before ON_GROUND."""
     ap = airborne(make("square", v_mps=1.3, square_side_m=4.0, drift_std_mps=0.0), alt=1.0)
-    deck, s = ap.world.deck_pose(), ap.world.vehicle.state
-    v_deck = ap.world.ugv.v_world().copy()
-    u = v_deck[:2] / np.linalg.norm(v_deck[:2])
-    s.p_world = np.array([deck.north - 0.2 * u[0], deck.east - 0.2 * u[1], -deck.height_m - 0.3])
-    s.v_world = v_deck.copy()
-    ap.world.vehicle.reset()
-    lag, history, max_lean = int(round(0.15 / DT)), [], 0.0
-    for i in range(int(round(12.0 / DT))):
+    u = _place_above_deck(ap, behind_m=0.2)
+    lag, history = int(round(0.15 / DT)), []
+
+    def send(i: int) -> None:
         history.append(ap.world.truth.v_world[:2].copy())
         if i % 12 == 0:
             v = history[max(0, len(history) - 1 - lag)]
@@ -374,11 +386,7 @@ def _ride_square_corner(anchored: bool) -> tuple[Autopilot, float]:
                 ap.set_position_target(PositionTarget(Frame.BODY_NED, ANCHORED, velocity=(fwd, right, 0.6)))
             else:
                 ap.set_position_target(vel(float(v[0]), float(v[1]), 0.6))
-        ap.step(DT)
-        if ap.landed_state != LandedState.ON_GROUND:
-            max_lean = max(max_lean, ap.world.vehicle.lean_target_rad)
-    assert ap.world.contact == "deck"
-    return ap, math.degrees(max_lean)
+    return ap, _fly_onto_deck(ap, 12.0, send)
 
 
 def test_riding_an_accelerating_deck_with_velocity_only_guided_winds_the_lean_up():

@@ -167,11 +167,9 @@ class CommandLink:
         if decision.setpoint is not None:
             *velocity, yaw_rate = decision.setpoint
             anchor = decision.anchor
-            if anchor is None:
-                target = PositionTarget(Frame.BODY_NED, VELOCITY_AND_YAW_RATE, velocity=tuple(velocity), yaw_rate=yaw_rate)
-            else:
-                target = PositionTarget(Frame.BODY_NED, ANCHORED_VELOCITY_AND_YAW_RATE, position=anchor.offset,
-                                        velocity=tuple(velocity), yaw_rate=yaw_rate)
+            mask = VELOCITY_AND_YAW_RATE if anchor is None else ANCHORED_VELOCITY_AND_YAW_RATE
+            target = PositionTarget(Frame.BODY_NED, mask, position=anchor.offset if anchor else (0.0, 0.0, 0.0),
+                                    velocity=tuple(velocity), yaw_rate=yaw_rate)
             self._queue.append((t + self.latency_s, target))
 
     def deliver(self, t: float) -> None:

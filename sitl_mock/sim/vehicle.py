@@ -347,6 +347,9 @@ class _FirstOrderControl:
     def reset(self, s: VehicleState | None) -> None:
         pass                                   # no memory beyond the vehicle's own state
 
+    def restart(self, s: VehicleState) -> None:
+        pass                                   # nor a submode to initialise
+
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
              takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None
              ) -> tuple[np.ndarray, tuple]:
@@ -389,8 +392,7 @@ class Multicopter:
     def restart_controller(self) -> None:
         """GUIDED changed between velocity and position+velocity targets: ArduCopter initialises its position
         controller from the present motion (the first-order airframe has nothing to initialise)."""
-        if isinstance(self._control, _ArduCopterControl):
-            self._control.restart(self.state)
+        self._control.restart(self.state)
 
     def _setpoint(self, cmd: VehicleCommand) -> np.ndarray:
         c = self.config
