@@ -86,7 +86,9 @@ mission:                        # section 3.1
                                   # (ArduCopter: BODY_NED position offset 0): with velocity only, GUIDED's position
                                   # target ran ahead of the carried vehicle on a turning or accelerating deck and the
                                   # lean target wound up past 15 deg, so the land detector never agreed (16 of the
-                                  # beyond_paper sweep's first 1522 attempts climbed off the deck)
+                                  # beyond_paper sweep's first 1522 attempts climbed off the deck). From the final
+                                  # descent's start, so GUIDED's change of submode (which sets its velocity
+                                  # integrator to the acceleration demanded then) is not in the contact's transient
 cycles:                         # section 4.2.3
   attempts: 50
   land_after_s: 10.0

@@ -226,6 +226,34 @@ def test_in_contact_the_ride_holds_the_uav_where_it_is_on_an_autopilot_that_take
     assert (command.anchor.offset if command.anchor else None) == (pytest.approx((0.0, 0.0, press * 0.1)) if anchored else None)
 
 
+@pytest.mark.parametrize("config, profile, anchored", [("default", ARDUPILOT, True), ("default", PX4, False),
+                                                     ("paper", ARDUPILOT, False)])
+def test_the_held_position_starts_with_the_final_descent_not_at_the_contact(config, profile, anchored):
+    # The change of ArduCopter's GUIDED submode (velocity to position+velocity) sets its velocity integrator to
+    # the acceleration it demands then: made in the contact's transient it held up to 15 degrees of lean on the
+    # deck. So the anchor (the UAV's own position, nothing below it yet) starts where the final descent does, and
+    # not above it.
+    pipeline = Pipeline(load_config(config), State.LANDING, profile)
+    pipeline.mission.m.last_seen_t = 0.0
+    pipeline.mission.m.last_error_m = 0.05
+    deck = np.zeros((480, 640, 3), np.uint8)
+    deck[:] = (0, 0, 230)                                   # the view all deck: seen, but no whole deck to measure
+    final_descent = pipeline.config.mission.final_descent
+
+    def at(t: float, range_m: float):
+        tel = Telemetry(p_local=(0.0, 0.0, -range_m), v_local=(0.3, 0.1, 0.5), range_m=range_m, range_age_s=0.0,
+                        range_min_m=0.2, alt_above_home_m=range_m, armed=True, mode=profile.control_mode,
+                        landed_state=LANDED_IN_AIR)
+        return pipeline.step(Observation(t, tel, deck))
+
+    high = at(0.1, 3.0)
+    assert high.state == State.LANDING and high.v_level is not None and high.anchor is None
+    low = at(0.2, 0.6)
+    assert low.state == State.LANDING and low.v_level is not None and low.v_level[2] > 0.0
+    assert any(isinstance(e, FinalDescent) for e in low.events) == final_descent
+    assert (low.anchor.offset if low.anchor else None) == ((0.0, 0.0, 0.0) if anchored else None)
+
+
 def _deck_in_image(camera: CameraModel, size_m: float, yaw: float, offset: tuple[float, float], roll: float,
                    pitch: float, h: float) -> bool:
     """Project the deck's corners one by one (the definition whole_deck_fits_below_m solves in closed form)."""

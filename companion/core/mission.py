@@ -106,9 +106,10 @@ class MissionConfig:
     touchdown_velocity_tol_mps: float = 0.3
     touchdown_vz_max_mps: float = 0.2      # contact: vertical speed (EKF) near zero
     touchdown_press_mps: float = 0.6       # after contact, until ON_GROUND: down, so the land detector triggers
-    touchdown_hold_position: bool = False  # riding the deck, the setpoint also holds the vehicle's own position, on
-                                           # an autopilot that takes one (AutopilotProfile.anchors_position): its
-                                           # position target cannot run ahead of the carried vehicle
+    touchdown_hold_position: bool = False  # from the final descent's start (or the ride, without one), the setpoint
+                                           # also holds the vehicle's own position, on an autopilot that takes one
+                                           # (AutopilotProfile.anchors_position): its position target cannot run
+                                           # ahead of the carried vehicle
     touchdown_confirm_s: float = 8.0       # contact without ON_GROUND this long: climb off and land again (the
                                            # real SITL, ship at 1 m/s: ON_GROUND 2.1-4.9 s after contact)
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
@@ -215,6 +216,7 @@ class MissionOutput:
     ride: bool = False                      # in contact: fly the deck's velocity, no controller
     press_down_m: float = 0.0               # riding in contact: the press as a distance, touchdown_press_mps times
                                             # the time since contact, up to PRESS_DISTANCE_MAX_S of it
+    final: bool = False                     # in LANDING's final descent (from its entry height to the touchdown)
     requests: tuple[AutopilotRequest, ...] = ()
     events: tuple[Event, ...] = ()
     lost: bool = False
@@ -534,5 +536,6 @@ class Mission:
         return slow / v0 + (v1 - v0) / a + (fast - speeding_up) / v1
 
     def _out(self, vz, horizontal, requests, events, ride: bool = False, press_down_m: float = 0.0) -> MissionOutput:
-        return MissionOutput(self.state, vz, horizontal, ride, press_down_m, tuple(r for r in requests if r is not None),
-                             tuple(events), self.m.lost)
+        final = self.state == State.LANDING and (self.m.final_deadline is not None or self.m.contact_t is not None)
+        return MissionOutput(self.state, vz, horizontal, ride, press_down_m, final,
+                             tuple(r for r in requests if r is not None), tuple(events), self.m.lost)
