@@ -12,3 +12,68 @@ def test_a_full_cycle_on_the_real_arducopter_lands_disarms_on_the_deck_and_rides
     lines = []
     ok, summary = run_ardupilot_demo(binary, cycles=1, ship_speed_mps=0.5, echo=lines.append)
     assert ok, summary + "\n" + "\n".join(lines[-40:])
+
+
+def test_a_gps_loss_in_a_guided_hover_ends_in_the_ekf_failsafe_s_land_after_dead_reckoning(arducopter_sitl):
+    # What the mock's gps_losses fault models (sitl_mock/sim/faults.py): no GPS, the EKF dead-reckons with its
+    # variances low, and about 8 s later ArduCopter's EKF failsafe (FS_EKF_ACTION 1) switches GUIDED to LAND.
+    import time
+
+    from pymavlink import mavutil
+
+    from sitl_mock.lab.ardupilot_demo import ArduCopterSitl
+
+    binary, _ = arducopter_sitl
+    sitl = ArduCopterSitl(binary, ship_speed_mps=0.0)
+    try:
+        m = mavutil.mavlink_connection("tcp:127.0.0.1:5760", source_system=255, retries=30)
+        m.wait_heartbeat(timeout=60)
+        m.mav.request_data_stream_send(m.target_system, m.target_component, mavutil.mavlink.MAV_DATA_STREAM_ALL, 10, 1)
+
+        def until(done, timeout_s: float, what: str, on_message=lambda msg: None):
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                msg = m.recv_match(blocking=True, timeout=0.2)
+                if msg is not None:
+                    on_message(msg)
+                if done():
+                    return
+            raise AssertionError(f"no {what} within {timeout_s:g} s")
+
+        def armed() -> bool:
+            hb = m.messages.get("HEARTBEAT")
+            return hb is not None and bool(hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+        def flags() -> int:
+            report = m.messages.get("EKF_STATUS_REPORT")
+            return report.flags if report is not None else 0
+
+        until(lambda: flags() & mavutil.mavlink.EKF_POS_HORIZ_ABS, 90.0, "EKF with an absolute position")
+        m.set_mode("GUIDED")
+        until(lambda: m.flightmode == "GUIDED", 10.0, "GUIDED")
+        deadline = time.monotonic() + 60.0
+        while not armed() and time.monotonic() < deadline:    # the pre-arm checks pass some seconds after the EKF
+            m.mav.command_long_send(m.target_system, m.target_component,
+                                    mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            m.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0)
+        assert armed()
+        m.mav.command_long_send(m.target_system, m.target_component, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF,
+                                0, 0, 0, 0, 0, 0, 0, 4.0)
+        until(lambda: "GLOBAL_POSITION_INT" in m.messages and m.messages["GLOBAL_POSITION_INT"].relative_alt > 3500,
+              30.0, "the takeoff to 3.5 m")
+
+        m.mav.param_set_send(m.target_system, m.target_component, b"SIM_GPS1_ENABLE", 0,
+                             mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        gps_off = time.monotonic()
+        variances: list[float] = []
+
+        def record(msg) -> None:
+            if msg.get_type() == "EKF_STATUS_REPORT":
+                variances.append(max(msg.velocity_variance, msg.pos_horiz_variance, msg.pos_vert_variance))
+
+        until(lambda: m.flightmode == "LAND", 20.0, "LAND after the GPS went", record)
+        after_s = time.monotonic() - gps_off
+        assert 5.0 < after_s < 12.0, f"LAND {after_s:.1f} s after the GPS went (8.2 s measured)"
+        assert variances and max(variances) < 0.8      # the position lost, not a variance past FS_EKF_THRESH
+    finally:
+        sitl.stop()

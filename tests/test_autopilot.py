@@ -276,6 +276,37 @@ def test_ekf_failsafe_lands_after_one_second_pauses_four_then_descends_without_p
     assert not ap.armed and ap.mode == Mode.LAND        # landed and disarmed; the mode stays
 
 
+def test_a_gps_loss_dead_reckons_then_the_ekf_failsafe_lands_with_the_variances_still_low():
+    # ArduCopter's SITL, GUIDED hover, SIM_GPS1_ENABLE 0: the variances stayed at 0.00-0.04, and the failsafe's
+    # LAND came 8.2 s after the GPS went (config/ardupilot/README.md). The mock: 7.2 s of dead reckoning, 1 s of
+    # checks.
+    ap = airborne(with_faults(Faults(ekf=EkfFaults(gps_losses=(8.0, 30.0)))))
+    while ap.t < 8.0 + 7.2 + 0.9:
+        ap.set_position_target(vel(0.0))
+        ap.step(DT)
+        assert ap.world.sensors.ekf.variance < ap.config.fs_ekf_thresh
+    assert ap.mode == Mode.GUIDED and not ap.failsafes
+    assert not ap.world.sensors.ekf.position_ok
+    run(ap, 0.3, vel(0.0))
+    assert ap.mode == Mode.LAND
+    assert ap.failsafes == [(pytest.approx(8.0 + 8.2, abs=0.12), "EKF failsafe: LAND")]
+
+
+def test_a_gps_loss_shorter_than_the_dead_reckoning_leaves_guided_alone():
+    # The real SITL, 4 s without GPS: GUIDED throughout, the local position back within 0.2 m of where it was.
+    ap = airborne(with_faults(Faults(ekf=EkfFaults(gps_losses=(8.0, 5.0), drift_mps=0.2))))
+
+    def ekf_error_m() -> float:
+        w = ap.world
+        return float(np.linalg.norm((np.array(w.sensors.ekf.p_local) - (w.truth.p_world - w.sensors.ekf_origin_world))[:2]))
+
+    run(ap, 12.9 - ap.t, vel(0.0))
+    assert ekf_error_m() > 0.5                           # dead reckoning drifted (0.2 m/s for 4.9 s)
+    run(ap, 5.0, vel(0.0))
+    assert ap.mode == Mode.GUIDED and not ap.failsafes and ap.world.sensors.ekf.position_ok
+    assert ekf_error_m() < 0.2                           # the GPS's return took the drift back
+
+
 def test_ekf_failsafe_in_land_mode_drifts_with_the_wind():
     wind = WorldConfig(ugv=UgvConfig(trajectory="stationary"), wind=WindConfig(north_mps=2.0))
     ap = airborne(Autopilot(World(wind, Faults(ekf=EkfFaults(unhealthy=(8.0, 30.0), drift_mps=0.0)))))

@@ -26,7 +26,12 @@ The estimator: `unhealthy` windows in which the EKF reports its horizontal posit
 ArduCopter's FS_EKF_THRESH, 0.8 by default, so its EKF failsafe follows: sitl_mock/sim/autopilot.py), while
 its position error grows at `drift_mps` in a random direction; and `glitches` (a GPS glitch the EKF
 follows): during each window the local position is off by `glitch_m` towards `glitch_bearing_deg` (a jump
-in at the start, a jump back at the end).
+in at the start, a jump back at the end); and `gps_losses` (no GPS): the EKF dead-reckons, its flags and
+variances unchanged, its position error growing at `drift_mps` (gone when the GPS is back), and
+`dead_reckoning_s` into the loss it reports the horizontal position as not usable, its variances still low. That is what ArduCopter's SITL
+did with SIM_GPS1_ENABLE 0 in a GUIDED hover (config/ardupilot/README.md): EKF_STATUS_REPORT's variances at
+0.00-0.04 throughout, and "EKF variance", "EKF Failsafe: changed to LAND Mode" 8.2 s after the GPS went, its
+1 s of checks included.
 
 The battery: `sags` windows in which the pack's voltage is `sag_v` lower and the remaining capacity it
 reports `sag_remaining_pct` lower (0 for a monitor that counts milliamp-hours, as ArduPilot's does with a
@@ -138,11 +143,14 @@ class EkfFaults:
     glitches: tuple[float, ...] = ()          # [start, duration, ...]: the local position off by glitch_m
     glitch_m: float = 3.0
     glitch_bearing_deg: float = 90.0          # towards east
+    gps_losses: tuple[float, ...] = ()        # [start, duration, ...]: no GPS, the EKF dead-reckons
+    dead_reckoning_s: float = 7.2             # into a GPS loss, the horizontal position is no longer usable
 
     def __post_init__(self) -> None:
         _windows("unhealthy", self.unhealthy)
         _windows("glitches", self.glitches)
-        for name in ("variance", "drift_mps", "glitch_m"):
+        _windows("gps_losses", self.gps_losses)
+        for name in ("variance", "drift_mps", "glitch_m", "dead_reckoning_s"):
             _non_negative(name, getattr(self, name))
         if not math.isfinite(self.glitch_bearing_deg):
             raise ValueError(f"glitch_bearing_deg: must be finite, got {self.glitch_bearing_deg}")
@@ -292,11 +300,13 @@ class SensorFaultModel:
         heading = self._rng.uniform(0.0, 2.0 * math.pi)
         self._drift_dir = np.array([math.cos(heading), math.sin(heading), 0.0])
         self._drift = np.zeros(3)
+        self._gps_drift = np.zeros(3)
         self.range_dropped = self.range_spiked = 0
         self._dropouts = _windows("dropouts", self.rangefinder.dropouts)
         self._spikes = _windows("spikes", self.rangefinder.spikes)
         self._unhealthy = _windows("unhealthy", self.ekf.unhealthy)
         self._glitches = _windows("glitches", self.ekf.glitches)
+        self._gps_losses = _windows("gps_losses", self.ekf.gps_losses)
         self._sags = _windows("sags", self.battery.sags)
         self._gusts = _windows("gusts", self.wind.gusts)
 
@@ -320,12 +330,20 @@ class SensorFaultModel:
     def ekf_unhealthy(self, t: float) -> bool:
         return self._in(self._unhealthy, t)
 
+    def ekf_position_lost(self, t: float) -> bool:
+        """A GPS loss longer than the EKF's dead reckoning: no usable horizontal position, variances low."""
+        tau = t - self.origin_s
+        return any(start + self.ekf.dead_reckoning_s <= tau < start + duration for start, duration in self._gps_losses)
+
     def ekf_error_m(self, t: float, dt: float) -> np.ndarray:
         """What the faults add to the EKF's position error now (NED, m); dt: since the last sample."""
         f = self.ekf
         if self.ekf_unhealthy(t):
             self._drift = self._drift + f.drift_mps * dt * self._drift_dir
-        error = self._drift.copy()
+        # Dead reckoning drifts too, and the GPS's return takes it back (the real SITL: a 0.23 m step, gone in 3 s).
+        self._gps_drift = self._gps_drift + f.drift_mps * dt * self._drift_dir if self._in(self._gps_losses, t) \
+            else np.zeros(3)
+        error = self._drift + self._gps_drift
         if self._in(self._glitches, t):
             bearing = math.radians(f.glitch_bearing_deg)
             error[:2] += f.glitch_m * np.array([math.cos(bearing), math.sin(bearing)])

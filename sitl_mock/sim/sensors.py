@@ -169,11 +169,12 @@ class Sensors:
         self._ekf_drift = self._ekf_drift + c.ekf_drift_m_per_sqrt_s * math.sqrt(period) * rng.standard_normal(3)
         p = v.p_world - self.ekf_origin_world + self._ekf_drift + c.ekf_pos_noise_m * rng.standard_normal(3)
         vel = v.v_world + c.ekf_vel_noise_mps * rng.standard_normal(3)
-        healthy = True
+        healthy, position_ok = True, True
         if self.faults is not None:
             p = p + self.faults.ekf_error_m(t, period)
             healthy = not self.faults.ekf_unhealthy(t)
-        self.ekf = EkfReading(t, tuple(p), tuple(vel), healthy,
+            position_ok = healthy and not self.faults.ekf_position_lost(t)
+        self.ekf = EkfReading(t, tuple(p), tuple(vel), position_ok,
                               EKF_HEALTHY_VARIANCE if healthy else self.faults.ekf.variance)
 
     def _battery(self, t: float, current_a: float) -> BatteryReading:
