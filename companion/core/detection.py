@@ -821,12 +821,15 @@ def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
     (median_high - median_low) / median_high, which stays small when a
     saturated top is split in its own noise.
     """
-    cum_levels = np.cumsum(counts, dtype=float)
+    # In float64 from the start (numpy's mixed-type loops cost more than the cast), and np.add.accumulate is
+    # np.cumsum without its dispatch.
+    counts = counts.astype(float)
+    cum_levels = np.add.accumulate(counts)
     total = float(cum_levels[-1])
     if not total > 0.0:
         return 255, 0.0, 0.0
     # Between-class variance times total^4 (the same argmax): (mean_all w - mean_low-sum)^2 / (w (1 - w)).
-    level_sum = np.cumsum(counts * _LEVELS)
+    level_sum = np.add.accumulate(counts * _LEVELS)
     gap = float(level_sum[-1]) * cum_levels - level_sum * total
     t = int(np.argmax(gap * gap / np.maximum(cum_levels * (total - cum_levels), 1.0)))   # 0 where a class is empty
     cum = cum_levels.tolist()             # the rest in plain floats (exact: counts are integers)
@@ -844,11 +847,13 @@ def _otsu_u8(counts: np.ndarray) -> tuple[int, float, float]:
 
 def _mad(cum: list[float], median: int, lo: int, hi: int, half: float) -> int:
     """The median absolute deviation of the class of levels lo..hi (inclusive) of a cumulative histogram: the
-    least d with half the class within d of its median (as many steps as the MAD, which is small)."""
+    least d with half the class within d of its median (as many steps as the MAD, which is small; the window
+    clamped to the class by comparisons, as min and max calls cost more than the step itself)."""
+    below_class = cum[lo - 1] if lo > 0 else 0.0
     d = 0
     while True:
-        a, b = max(median - d, lo), min(median + d, hi)
-        if cum[b] - (cum[a - 1] if a > 0 else 0.0) >= half:
+        a, b = median - d, median + d
+        if (cum[b] if b < hi else cum[hi]) - (cum[a - 1] if a > lo else below_class) >= half:
             return d
         d += 1
 
