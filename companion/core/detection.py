@@ -644,31 +644,47 @@ def _refine_sides(corners, boundary: np.ndarray, c: DetectionConfig, outward_px:
     in plain floats (numpy's per-call cost is most of the time on arrays this small)."""
     q = _pairs(corners)
     cu, cv = sum(u for u, _ in q) / 4.0, sum(v for _, v in q) / 4.0
-    along_rows, across_rows = [], []
+    along_rows, across_rows = [], []          # flat: numpy reads one list of floats faster than nested ones
     for (u0, v0), (u1, v1) in zip(q, q[1:] + q[:1]):
         su, sv = u1 - u0, v1 - v0
         length2 = su * su + sv * sv
         if length2 < 4.0:
             return None
         length = math.sqrt(length2)
-        along_rows.append((su / length2, sv / length2, -(u0 * su + v0 * sv) / length2 - 0.5))
-        across_rows.append((-sv / length, su / length, (u0 * sv - v0 * su) / length))
+        along_rows += (su / length2, sv / length2, -(u0 * su + v0 * sv) / length2 - 0.5)
+        across_rows += (-sv / length, su / length, (u0 * sv - v0 * su) / length)
     points = _homogeneous(boundary)
-    limits = np.array((0.5 - c.side_fit_trim_frac,) * 4 + (c.side_fit_inlier_px,) * 4)
-    inside = np.abs(points @ np.array(along_rows + across_rows).T) <= limits   # N x 8
-    lines = _tls_lines_h(points, (inside[:, :4] & inside[:, 4:]).T.astype(float))
+    inside = np.abs(np.array(along_rows + across_rows).reshape(8, 3) @ points) <= _side_limits(c)   # 8 x N
+    lines = _tls_lines_h(points, (inside[:4] & inside[4:]).astype(float))
     if lines is None:
         return None
-    # Normals outwards: the centre on the inner side of each line.
-    oriented = [(a, b, d) if a * cu + b * cv + d <= 0.0 else (-a, -b, -d) for a, b, d in lines]
-    return _intersect_adjacent([(a, b, d - outward_px) for a, b, d in oriented])
+    sides = []
+    for a, b, d in lines:
+        if not a * cu + b * cv + d <= 0.0:      # normals outwards: the centre on the inner side of each line
+            a, b, d = -a, -b, -d
+        sides.append((a, b, d - outward_px))
+    return _intersect_adjacent(sides)
+
+
+_SIDE_LIMITS: dict[tuple[float, float], np.ndarray] = {}
+
+
+def _side_limits(c: DetectionConfig) -> np.ndarray:
+    """_refine_sides' bounds on |along - 0.5| (4 sides) and |across| (4 sides) as a column, built once per
+    setting."""
+    key = (c.side_fit_trim_frac, c.side_fit_inlier_px)
+    if key not in _SIDE_LIMITS:
+        _SIDE_LIMITS[key] = np.array((0.5 - key[0],) * 4 + (key[1],) * 4)[:, None]
+    return _SIDE_LIMITS[key]
 
 
 def _homogeneous(points: np.ndarray) -> np.ndarray:
-    """N x 2 points as N x 3 float rows (x, y, 1). For integer points such as a contour's, every product and
-    sum of _tls_lines_h is an integer well under 2^53, so exact."""
-    out = np.ones((len(points), 3))
-    out[:, :2] = points
+    """N x 2 points as the 3 x N float rows x, y, 1: point by point in columns, so that numpy's loops run
+    along the N points (along the 3 coordinates, each call costs several times more). For integer points
+    such as a contour's, every product and sum of _tls_lines_h is an integer well under 2^53, so exact."""
+    out = np.empty((3, len(points)))
+    out[:2] = points.T
+    out[2] = 1.0
     return out
 
 
@@ -683,11 +699,13 @@ _MOMENT_FACTORS = (np.array([2, 0, 1, 0, 1, 0]), np.array([2, 2, 2, 0, 1, 1]))  
 
 
 def _tls_lines_h(points_h: np.ndarray, weights: np.ndarray) -> list[tuple[float, float, float]] | None:
-    """_tls_lines on points given as N x 3 (x, y, 1): the scatter matrix's major axis, closed form for 2 x 2,
-    from the weighted raw moments (1, x, y, xx, yy, xy) of each row, one matrix product for all."""
-    products = points_h[:, _MOMENT_FACTORS[0]] * points_h[:, _MOMENT_FACTORS[1]]
+    """_tls_lines on points given as 3 x N (rows x, y, 1; see _homogeneous): the scatter matrix's major axis,
+    closed form for 2 x 2, from the weighted raw moments (1, x, y, xx, yy, xy) of each row of weights, one
+    matrix product for all. (Six moments, as many columns as ever: BLAS sums in an order that depends on
+    the shape, and non-integer points such as Canny's sub-pixel ones would then come out a bit apart.)"""
+    products = points_h[_MOMENT_FACTORS[0]] * points_h[_MOMENT_FACTORS[1]]
     lines = []
-    for n, sx, sy, sxx, syy, sxy in (weights @ products).tolist():
+    for n, sx, sy, sxx, syy, sxy in (weights @ products.T).tolist():
         if n < 2.0:
             return None
         mx, my = sx / n, sy / n
