@@ -225,6 +225,19 @@ def test_non_square_red_shapes_rejected(grass_cam, draw, method):
     assert PlatformDetector(DetectionConfig(method=method)).detect(img) is None
 
 
+@pytest.mark.parametrize("hue_low_max, hue_high_min, sat_min, val_min",
+                         [(10, 170, 120, 50), (20, 160, 0, 0), (0, 180, 120, 50), (10, 165, 120, 50), (0, 179, 1, 1)])
+def test_red_mask_is_the_hue_saturation_value_threshold_on_every_colour(hue_low_max, hue_high_min, sat_min, val_min):
+    """Every 8-bit BGR colour once: the mask (folded about a whole hue when the window is symmetric about one,
+    else two ranges) is exactly hue <= hue_low_max or >= hue_high_min, with saturation and value at their minima."""
+    levels = np.arange(256, dtype=np.uint8)
+    colours = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), -1).reshape(4096, 4096, 3)
+    config = DetectionConfig(hue_low_max=hue_low_max, hue_high_min=hue_high_min, sat_min=sat_min, val_min=val_min)
+    hue, sat, val = np.moveaxis(cv2.cvtColor(colours, cv2.COLOR_BGR2HSV), -1, 0)
+    red = ((hue <= hue_low_max) | (hue >= hue_high_min)) & (sat >= sat_min) & (val >= val_min)
+    assert np.array_equal(PlatformDetector(config).red_mask(colours) > 0, red)
+
+
 # ---- configuration ----------------------------------------------------------------
 
 
