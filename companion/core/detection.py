@@ -413,7 +413,9 @@ class PlatformDetector:
             value_counts = cv2.calcHist([hsv], [2], blob_mask, [256], [0, 256]).ravel()
             threshold, separation, contrast = _otsu_u8(value_counts)
             if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
-                yield cv2.bitwise_and(blob_mask, cv2.inRange(hsv, (0, 0, threshold + 1), (255, 255, 255)))
+                # Value > threshold on the value plane alone: half the time of an inRange on all three.
+                brighter = cv2.threshold(cv2.extractChannel(hsv, 2), threshold, _MASK_ON, cv2.THRESH_BINARY)[1]
+                yield cv2.bitwise_and(blob_mask, brighter)
         yield blob_mask
 
     def _parts(self, top, offset, width, height, expected_area_px):
@@ -901,7 +903,7 @@ def _meet_beyond(a, a_along, b, b_along) -> tuple[float, float] | None:
 
 def _filled(like: np.ndarray, outline: np.ndarray) -> tuple[np.ndarray, float]:
     """A mask the size of like with the outline filled (holes and all), and its pixel count."""
-    mask = np.zeros_like(like)
+    mask = np.zeros(like.shape, np.uint8)     # not zeros_like: its Python wrapper costs more than the fill
     cv2.drawContours(mask, [outline], 0, _MASK_ON, cv2.FILLED)
     return mask, float(cv2.countNonZero(mask))
 
