@@ -332,6 +332,7 @@ class Service:
             vehicle_known=link.vehicle is not None,
             position_age_s=now - position.t if position is not None else math.inf,
             ekf_problem=ekf.problem if ekf is not None else None,
+            gps_problem=link.gps.problem if link.gps is not None else None,
             range_age_s=abs(now - rangefinder.t) if rangefinder is not None else math.inf,
             range_min_m=rangefinder.min_m if rangefinder is not None else 0.0,
             frame_age_s=self.camera.frozen_for_s(now) if self.camera is not None else math.inf,

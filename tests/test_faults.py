@@ -10,7 +10,8 @@ from sitl_mock.cli import main as sitl_mock_main
 from sitl_mock.lab.scenarios import ScenarioError, load_faults, scenario_from_dict
 from companion.config import load_config
 from companion.core.cycle_mission import CycleConfig
-from companion.mavlink.link import EkfStatus
+from companion.mavlink.link import EkfStatus, GpsStatus
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from sitl_mock.lab.faults_table import Trial, run_trial
 from sitl_mock.lab.harness import LockstepFlight
 from sitl_mock.sim.faults import (BatteryFaults, CameraFaultModel, CameraFaults, EkfFaults, Faults, LinkFaultModel,
@@ -232,6 +233,24 @@ def test_lockstep_an_unhealthy_ekf_on_the_deck_holds_the_takeoff_until_it_recove
             assert not flight.autopilot.armed
     assert any(t.startswith("takeoff held: EKF not healthy") for t in texts)
     assert flight.autopilot.armed and flight.world.contact is None      # it took off once the EKF was back
+
+
+@pytest.mark.parametrize("loss_s", [4.0, 20.0])
+def test_lockstep_a_gps_lost_on_the_deck_holds_the_takeoff_until_it_is_back(loss_s):
+    # Without the GPS the EKF dead-reckons, its flags and variances as good as before, and 8.2 s later its
+    # failsafe lands the vehicle (real SITL): taking off then ended on the ground beside the moving deck in
+    # all 5 trials of the faults table. GPS_RAW_INT's NO_FIX holds the takeoff instead.
+    result = run_trial(Trial("GPS loss", "nominal" if loss_s == 4.0 else "severe", "on the deck", seed=1))
+    assert result.safe and result.outcome.startswith("on the deck")
+    assert result.acted == "companion" and "held the takeoff" in result.companion
+
+
+def test_gps_raw_int_without_a_3d_fix_is_a_problem_and_no_receiver_is_not():
+    assert GpsStatus(0.0, mavlink.GPS_FIX_TYPE_NO_GPS).problem is None         # a GPS-free setup
+    assert GpsStatus(0.0, mavlink.GPS_FIX_TYPE_3D_FIX).problem is None
+    assert GpsStatus(0.0, mavlink.GPS_FIX_TYPE_RTK_FIXED).problem is None
+    for fix in (mavlink.GPS_FIX_TYPE_NO_FIX, mavlink.GPS_FIX_TYPE_2D_FIX):
+        assert GpsStatus(0.0, fix).problem == f"GPS without a 3D fix (fix type {fix})"
 
 
 def test_lockstep_a_10_m_gps_glitch_during_the_landing_still_lands_on_the_deck():

@@ -392,6 +392,8 @@ def test_request_streams_brings_attitude_local_position_and_rangefinder(mock):
             assert link.battery.voltage_v > 10.0
             await until(lambda: link.ekf is not None, "EKF status")
             assert link.ekf.healthy
+            await until(lambda: link.gps is not None, "GPS_RAW_INT")
+            assert link.gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and link.gps.problem is None
         finally:
             link.close()
 

@@ -94,6 +94,7 @@ class Health:
     vehicle_known: bool = True                   # a HEARTBEAT has told armed and mode
     position_age_s: float = 0.0                  # LOCAL_POSITION_NED
     ekf_problem: str | None = None               # why the EKF is not healthy, None if it is (or unknown)
+    gps_problem: str | None = None               # a GPS without a 3D fix, None if it has one (or there is none)
     range_age_s: float = 0.0                     # DISTANCE_SENSOR
     range_min_m: float = 0.0                     # its min_distance: it cannot read closer than this
     frame_age_s: float = 0.0                     # since the camera's last frame
@@ -373,6 +374,8 @@ class Supervisor:
             problems.append("no local position (EKF)")
         if h.ekf_problem is not None:
             problems.append(h.ekf_problem)
+        if h.gps_problem is not None:
+            problems.append(h.gps_problem)      # the EKF dead-reckons for seconds, then its failsafe lands
         if h.range_age_s > s.max_range_age_s:
             problems.append("rangefinder silent")
         elif h.range_min_m > self.config.mission.touchdown_range_max_m:

@@ -75,7 +75,7 @@ logging.getLogger(mavlink.__name__).setLevel(logging.WARNING)
 # Message rates in Hz of autopilot time; 0 or less turns a message off.
 DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0, "DISTANCE_SENSOR": 10.0, "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "EKF_STATUS_REPORT": 2.0,
+    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "EKF_STATUS_REPORT": 2.0, "GPS_RAW_INT": 2.0,
 }
 # EKF_STATUS_REPORT flags a local-position flight needs: attitude, horizontal velocity, relative
 # horizontal and absolute vertical position.
@@ -160,6 +160,22 @@ class EkfStatus:
             return None
         return (f"EKF not healthy (flags {self.flags:#x}"
                 f"{', variance at failsafe level' if self.worst_variance >= 1 else ''})")
+
+
+@dataclass(frozen=True)
+class GpsStatus:
+    t: float | None
+    fix_type: int                                 # GPS_RAW_INT's GPS_FIX_TYPE
+
+    @property
+    def problem(self) -> str | None:
+        """A GPS that is there without a 3D fix (NO_FIX or 2D_FIX). On ArduCopter's SITL with the GPS turned off it
+        read NO_FIX within 0.5 s, while the EKF dead-reckoned with its flags and variances as good as before, and
+        its failsafe landed the vehicle 8.2 s later (config/ardupilot/README.md). NO_GPS (no receiver: a
+        GPS-free setup) is not a problem."""
+        if self.fix_type in (mavlink.GPS_FIX_TYPE_NO_FIX, mavlink.GPS_FIX_TYPE_2D_FIX):
+            return f"GPS without a 3D fix (fix type {self.fix_type})"
+        return None
 
 
 @dataclass(frozen=True)
@@ -286,6 +302,7 @@ class MavlinkLink:
         self.history = TelemetryHistory(history_s)
         self.battery: Battery | None = None
         self.ekf: EkfStatus | None = None                  # None: the autopilot does not report it
+        self.gps: GpsStatus | None = None                  # None: no GPS_RAW_INT yet
         self._conn = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closed_reason: str | None = None
@@ -310,6 +327,7 @@ class MavlinkLink:
             "BATTERY_STATUS": self._on_battery_status,
             "HOME_POSITION": self._on_home_position,
             "EKF_STATUS_REPORT": self._on_ekf_status_report,
+            "GPS_RAW_INT": self._on_gps_raw_int,
             "COMMAND_ACK": self._on_command_ack,
             "TIMESYNC": self._on_timesync,
             "STATUSTEXT": self._on_statustext,
@@ -697,6 +715,9 @@ class MavlinkLink:
             self.bad_input.note("bad_values", msg.get_type())
             return
         self.ekf = EkfStatus(self.timeline.at(mono), msg.flags, max(variances))
+
+    def _on_gps_raw_int(self, msg, mono: float) -> None:
+        self.gps = GpsStatus(self.timeline.at(mono), int(msg.fix_type))
 
     def _on_home_position(self, msg, mono: float) -> None:
         if not _finite(msg.x, msg.y, msg.z):

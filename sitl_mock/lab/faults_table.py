@@ -78,6 +78,12 @@ FAULTS: dict[str, dict[str, tuple[str, Faults]]] = {
         "nominal": ("local position off by 2 m for 3 s", Faults(ekf=EkfFaults(glitches=(0.0, 3.0), glitch_m=2.0))),
         "severe": ("local position off by 10 m for 5 s", Faults(ekf=EkfFaults(glitches=(0.0, 5.0), glitch_m=10.0))),
     },
+    "GPS loss": {
+        "nominal": ("no GPS for 4 s, within the EKF's 7.2 s of dead reckoning (position error growing 0.2 m/s)",
+                    Faults(ekf=EkfFaults(gps_losses=(0.0, 4.0), drift_mps=0.2))),
+        "severe": ("no GPS for 20 s: no position after 7.2 s, the EKF failsafe 1 s later (the real SITL: 8.2 s)",
+                   Faults(ekf=EkfFaults(gps_losses=(0.0, 20.0), drift_mps=0.2))),
+    },
     "battery sag": {
         "nominal": ("1 V sag for 5 s, remaining unchanged (mAh counted)",
                     Faults(battery=BatteryFaults(sags=(0.0, 5.0), sag_v=1.0))),

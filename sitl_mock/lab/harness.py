@@ -38,7 +38,7 @@ from companion.core.mission import State
 from companion.core.pipeline import Command
 from companion.core.requests import AutopilotRequest
 from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
-from companion.mavlink.link import EkfStatus
+from companion.mavlink.link import EkfStatus, GpsStatus
 from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
 from companion.core.autopilot_profile import ARDUPILOT, PROFILES, AutopilotProfile
 from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
@@ -46,7 +46,7 @@ from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Au
 from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
-from sitl_mock.sim.sensors import ekf_status_flags
+from sitl_mock.sim.sensors import ekf_status_flags, gps_fix
 from sitl_mock.sim.tracking_error import ErrorStats
 from sitl_mock.sim.world import World
 
@@ -147,6 +147,7 @@ class TelemetryLink:
             range_min_m=rng.min_m if rng is not None else 0.0,
             frame_age_s=frame_age_s,
             ekf_problem=EkfStatus(t, ekf_status_flags(ekf), ekf.variance).problem if ekf is not None else None,
+            gps_problem=GpsStatus(t, gps_fix(self.autopilot.world.faults, t)[0]).problem,
             battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )
 

@@ -31,7 +31,7 @@ variances unchanged, its position error growing at `drift_mps` (gone when the GP
 `dead_reckoning_s` into the loss it reports the horizontal position as not usable, its variances still low. That is what ArduCopter's SITL
 did with SIM_GPS1_ENABLE 0 in a GUIDED hover (config/ardupilot/README.md): EKF_STATUS_REPORT's variances at
 0.00-0.04 throughout, and "EKF variance", "EKF Failsafe: changed to LAND Mode" 8.2 s after the GPS went, its
-1 s of checks included.
+1 s of checks included. GPS_RAW_INT says NO_FIX at once (sitl_mock.sim.sensors.gps_fix).
 
 The battery: `sags` windows in which the pack's voltage is `sag_v` lower and the remaining capacity it
 reports `sag_remaining_pct` lower (0 for a monitor that counts milliamp-hours, as ArduPilot's does with a
@@ -330,6 +330,9 @@ class SensorFaultModel:
     def ekf_unhealthy(self, t: float) -> bool:
         return self._in(self._unhealthy, t)
 
+    def gps_lost(self, t: float) -> bool:
+        return self._in(self._gps_losses, t)
+
     def ekf_position_lost(self, t: float) -> bool:
         """A GPS loss longer than the EKF's dead reckoning: no usable horizontal position, variances low."""
         tau = t - self.origin_s
@@ -341,7 +344,7 @@ class SensorFaultModel:
         if self.ekf_unhealthy(t):
             self._drift = self._drift + f.drift_mps * dt * self._drift_dir
         # Dead reckoning drifts too, and the GPS's return takes it back (the real SITL: a 0.23 m step, gone in 3 s).
-        self._gps_drift = self._gps_drift + f.drift_mps * dt * self._drift_dir if self._in(self._gps_losses, t) \
+        self._gps_drift = self._gps_drift + f.drift_mps * dt * self._drift_dir if self.gps_lost(t) \
             else np.zeros(3)
         error = self._drift + self._gps_drift
         if self._in(self._glitches, t):

@@ -86,6 +86,12 @@ _EKF_POSITION = (mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink
                  | mavlink.EKF_PRED_POS_HORIZ_ABS)
 
 
+def gps_fix(faults: SensorFaultModel, t: float) -> tuple[int, int]:
+    """GPS_RAW_INT's fix type and satellites: a 3D fix with 10, NO_FIX with 3 during a GPS loss (the real SITL's
+    with SIM_GPS1_ENABLE 0, within 0.5 s)."""
+    return (mavlink.GPS_FIX_TYPE_NO_FIX, 3) if faults.gps_lost(t) else (mavlink.GPS_FIX_TYPE_3D_FIX, 10)
+
+
 def ekf_status_flags(ekf: EkfReading) -> int:
     """EKF_STATUS_REPORT's flags for a reading."""
     return _EKF_ALWAYS | (_EKF_POSITION if ekf.position_ok else 0)

@@ -57,7 +57,7 @@ from sitl_mock.sim.autopilot import (
     IGNORE_YAW_RATE,
 )
 from sitl_mock.sim.faults import LinkFaultModel
-from sitl_mock.sim.sensors import ekf_status_flags
+from sitl_mock.sim.sensors import ekf_status_flags, gps_fix
 from sitl_mock.sim.vehicle import GRAVITY_MPS2
 from sitl_mock.wire.faulty_link import FaultyLink
 
@@ -89,13 +89,13 @@ _TIME_EPS_S = 1e-9
 _ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
     "HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
     "DISTANCE_SENSOR", "SCALED_IMU", "RAW_IMU", "BATTERY_STATUS", "EXTENDED_SYS_STATE",
-    "HOME_POSITION", "AUTOPILOT_VERSION", "EKF_STATUS_REPORT",
+    "HOME_POSITION", "AUTOPILOT_VERSION", "EKF_STATUS_REPORT", "GPS_RAW_INT",
 )}
 
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM id -> message ids), ArduCopter's grouping of what we send.
 STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     mavlink.MAV_DATA_STREAM_RAW_SENSORS: (_ID["SCALED_IMU"], _ID["RAW_IMU"]),
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (_ID["SYS_STATUS"], _ID["EXTENDED_SYS_STATE"]),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (_ID["SYS_STATUS"], _ID["EXTENDED_SYS_STATE"], _ID["GPS_RAW_INT"]),
     mavlink.MAV_DATA_STREAM_POSITION: (_ID["LOCAL_POSITION_NED"], _ID["GLOBAL_POSITION_INT"]),
     mavlink.MAV_DATA_STREAM_EXTRA1: (_ID["ATTITUDE"],),
     mavlink.MAV_DATA_STREAM_EXTRA3: (_ID["DISTANCE_SENSOR"], _ID["BATTERY_STATUS"], _ID["EKF_STATUS_REPORT"]),
@@ -355,6 +355,7 @@ class MavlinkServer:
             _ID["HOME_POSITION"]: self._home_position,
             _ID["AUTOPILOT_VERSION"]: self._autopilot_version,
             _ID["EKF_STATUS_REPORT"]: self._ekf_status_report,
+            _ID["GPS_RAW_INT"]: self._gps_raw_int,
         }
         self._handlers = {
             "HEARTBEAT": lambda client, msg: None,
@@ -806,6 +807,15 @@ class MavlinkServer:
         return self._mav.global_position_int_encode(
             self._time_boot_ms, lat, lon, alt, relative_alt_mm,
             _i16(v[0] * 100.0), _i16(v[1] * 100.0), _i16(v[2] * 100.0), hdg_cdeg)
+
+    def _gps_raw_int(self, client: _Client, fresh_only: bool):
+        world = self.autopilot.world
+        if world.sensors.ekf is None:
+            return None
+        lat, lon, alt = self.origin.to_global(*world.sensors.ekf.p_local)
+        fix, satellites = gps_fix(world.faults, world.t)
+        return self._mav.gps_raw_int_encode(int(self.autopilot.world.t * 1e6), fix, lat, lon, alt,
+                                            65535, 65535, 65535, 65535, satellites)
 
     def _distance_sensor(self, client: _Client, fresh_only: bool):
         r = self.autopilot.world.sensors.range
