@@ -28,3 +28,19 @@ def test_a_soak_folder_is_not_resumed_with_other_settings(tmp_path):
     run_soak(tmp_path, ONE_CYCLE, stop_after_checkpoints=1)
     with pytest.raises(SystemExit, match="other settings"):
         run_soak(tmp_path, SoakSettings(cycles=2, seed=1, checkpoint_s=10.0))
+
+
+def test_the_soak_s_pack_lasts_a_thousand_cycles_and_nothing_else_changes():
+    # The simulator's 5000 mAh pack lasted 58 cycles (80 % of it, to the companion's 20 % reserve, which then
+    # held every takeoff): about 69 mAh a cycle, so 1000 cycles need 69 Ah, within 80 % of the soak's pack.
+    import dataclasses
+
+    from sitl_mock.lab.scenarios import campaign_base
+    from sitl_mock.lab.soak import SOAK_BATTERY_MAH, soak_scenario
+
+    base = campaign_base(None)
+    soak = soak_scenario(base)
+    assert soak.world.sensors.battery_capacity_mah == SOAK_BATTERY_MAH
+    assert 1000 * 0.8 * base.world.sensors.battery_capacity_mah / 58 < 0.8 * SOAK_BATTERY_MAH
+    same_pack = dataclasses.replace(soak.world.sensors, battery_capacity_mah=base.world.sensors.battery_capacity_mah)
+    assert dataclasses.replace(soak, world=dataclasses.replace(soak.world, sensors=same_pack)) == base

@@ -20,6 +20,7 @@ capped by `service.log`; this harness has no such cap).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -32,8 +33,19 @@ from companion.process_status import resident_mb
 from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs
 from sitl_mock.lab.harness import LockstepFlight
 from sitl_mock.lab.scenarios import campaign_base
+from sitl_mock.sim.scenario import Scenario
 
 SETTLED_WALL_S = 600.0      # memory grows while caches fill: growth is counted after the first 10 minutes
+# The simulator's 5000 mAh pack lasts 58 cycles of either soak (2026-12-23, both soaks at 412e0b3): then the
+# companion holds every takeoff at its 20 % reserve, as it should, and the soak flies no more. A soak measures
+# leaks, not endurance (a long mission swaps or charges its pack on the deck): its pack lasts it.
+SOAK_BATTERY_MAH = 250_000.0
+
+
+def soak_scenario(base: Scenario) -> Scenario:
+    """base with a battery that lasts the soak (SOAK_BATTERY_MAH); nothing else changes."""
+    sensors = dataclasses.replace(base.world.sensors, battery_capacity_mah=SOAK_BATTERY_MAH)
+    return dataclasses.replace(base, world=dataclasses.replace(base.world, sensors=sensors))
 
 
 @dataclass(frozen=True)
@@ -57,7 +69,8 @@ class Sample:
 def new_flight(s: SoakSettings) -> LockstepFlight:
     job = campaign_jobs(CampaignSettings(scenario="lifelong", cycles=s.cycles, seed=s.seed, controller=s.controller),
                         campaign_base(None))[0]
-    return LockstepFlight(job.scenario, job.config, job.cycles, job.seed, job.max_sim_s, autopilot=job.autopilot)
+    return LockstepFlight(soak_scenario(job.scenario), job.config, job.cycles, job.seed, job.max_sim_s,
+                          autopilot=job.autopilot)
 
 
 def run_soak(state: Path, s: SoakSettings, stop_after_checkpoints: int | None = None) -> LockstepFlight:

@@ -35,7 +35,7 @@ from companion.config import load_config
 from companion.process_status import resident_mb
 from sitl_mock.lab.demo import CompanionProcess, Truth, companion_command, judge
 from sitl_mock.lab.scenarios import load_scenario
-from sitl_mock.lab.soak import claim_state, jsonl_lines, rss_growth
+from sitl_mock.lab.soak import claim_state, jsonl_lines, rss_growth, soak_scenario
 from sitl_mock.wire.runner import Runner
 
 CYCLE_SIM_S = 28.0          # one cycle's simulated time, about (takeoff, 10 s, landing, 1 s rest)
@@ -89,7 +89,7 @@ def _fly_leg(state: Path, s: WireSoakSettings, number: int, cycles: int, echo) -
     config_file.write_text(f"extends: {s.config}\nservice:\n  log:\n    health_period_s: {s.sample_s}\n")
     log_dir = state / f"logs-{number}"
     truth = Truth()
-    runner = Runner(load_scenario(None), speedup=s.speedup, endpoints=["tcpin:127.0.0.1:0"], frame_port=0,
+    runner = Runner(soak_scenario(load_scenario(None)), speedup=s.speedup, endpoints=["tcpin:127.0.0.1:0"], frame_port=0,
                     observer=truth)
     runner.start()
     command = companion_command(runner.server.tcp_ports[0], runner.frame_address, cycles, log_dir, str(config_file))
