@@ -5,7 +5,8 @@ Usage: python -m sitl_mock.lab.soak --state DIR [--cycles 1000] [--seed 1] [--co
                                     [--checkpoint-s 600]
 
 Flies the life-long campaign's flight (`sitl-mock campaign --scenario lifelong`: the paper's path and
-speeds, every frame rendered and detected at 60 Hz) for --cycles cycles. Every --checkpoint-s of simulated
+speeds, every frame rendered and detected at 60 Hz) for --cycles cycles, with a battery that lasts them
+(SOAK_BATTERY_MAH). Every --checkpoint-s of simulated
 time the whole flight is pickled to DIR/flight.pickle (written beside it and renamed, so an interruption
 leaves the last whole checkpoint) and a line goes to DIR/samples.jsonl: simulated time, wall time since
 this process started, the process's resident memory (VmRSS) and the attempts so far. Started again with

@@ -3,8 +3,8 @@ stream for hours of simulated time, sped up, with its memory, tasks and logs sam
 
 Usage: python -m sitl_mock.lab.soak_wire --state DIR [--cycles 260] [--speedup 3] [--sample-s 30]
 
-Flies what `sitl-mock demo` flies (the mock's default scenario, the companion's `sim` configuration, the
-paper's automated cycles) for --cycles cycles, about 28 s of simulated time each: 260 make two hours. Every
+Flies what `sitl-mock demo` flies (the mock's default scenario with a battery that lasts the soak, the
+companion's `sim` configuration, the paper's automated cycles) for --cycles cycles, about 28 s of simulated time each: 260 make two hours. Every
 --sample-s of wall time a line goes to DIR/samples.jsonl: the leg, wall and simulated time, the companion
 process's resident memory (VmRSS, read from /proc by this process), its asyncio task count (from its
 "health:" line, which DIR/companion.yaml asks for every --sample-s), and the size of its log folder. A leg
