@@ -107,7 +107,7 @@ class Pipeline:
         self.predictor = PlatformPredictor(config.prediction)
         self.controller = HeightAdaptivePI(config.control)
         self.mission = Mission(config.mission, config.control, state, profile)
-        self._anchor_ride = config.mission.touchdown_hold_position and profile.anchors_position   # and the final descent
+        self._holds_position = config.mission.touchdown_hold_position and profile.anchors_position
         self._t_prev: float | None = None
         self._last_measurement: Measurement | None = None
         # The final descent's entry height: where the whole deck stops fitting in the view (section 3.3.1),
@@ -206,7 +206,7 @@ class Pipeline:
                     ff = world_to_level(np.array([v_ff[0], v_ff[1], 0.0]), tel.yaw)
                     fwd, right = _limit(fwd + float(ff[0]), right + float(ff[1]), c.control.v_max_mps)
             v_level = (fwd, right, out.vz_mps)
-            if self._anchor_ride and (out.ride or out.final):
+            if self._holds_position and (out.ride or out.final):
                 # From the final descent's start, not the contact: the change of GUIDED submode sets ArduCopter's
                 # velocity integrator to the acceleration it demands at that moment (init_NE_controller), and in
                 # the contact's transient that was up to 15 degrees of lean, held on the deck for good.
