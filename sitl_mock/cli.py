@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from companion.mavlink.signing import SigningError, load_key
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, Endpoint
@@ -158,6 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--ship-circle", type=_positive_float, default=24.0, metavar="M",
                       help="with --ardupilot: the diameter of the ship's circle, SIM_SHIP_PSIZE (default 24: 12 m "
                            "radius; 200 for the 100 m circle of the fast-deck targets)")
+    demo.add_argument("--log-dir", default=None, metavar="DIR",
+                      help="keep the companion's flight logs (one CSV a flight) in DIR; by default they go to a "
+                           "temporary folder, removed at the end")
     add_autopilot_argument(demo)
     demo.set_defaults(func=cmd_demo)
     attach = commands.add_parser("attach", add_help=False,
@@ -240,7 +244,6 @@ def add_campaign_parser(commands) -> None:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
     from sitl_mock.lab import campaign
 
@@ -307,14 +310,22 @@ def exit_on_sigterm() -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     exit_on_sigterm()
+    log_dir = Path(args.log_dir) if args.log_dir else None
+    if log_dir is not None:
+        try:
+            log_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"{PROG} demo: error: {args.log_dir}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     if args.ardupilot is None:
         from sitl_mock.lab.demo import main as demo_main
         return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim",
-                         autopilot=args.autopilot)
+                         autopilot=args.autopilot, log_dir=log_dir)
     from sitl_mock.lab.ardupilot_demo import SitlError, run_ardupilot_demo
     try:
         ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",
-                                         echo=lambda text: print(text, flush=True), ship_circle_m=args.ship_circle)
+                                         echo=lambda text: print(text, flush=True), ship_circle_m=args.ship_circle,
+                                         log_dir=log_dir)
     except SitlError as exc:
         print(f"{PROG} demo: {exc}", file=sys.stderr)
         return 2

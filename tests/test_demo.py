@@ -45,3 +45,14 @@ def test_a_demo_stopped_by_sigterm_stops_the_companion_it_started():
     finally:
         if demo.poll() is None:
             demo.kill()
+
+
+def test_a_demo_keeps_the_companion_s_flight_logs_where_it_is_told(tmp_path):
+    # `sitl-mock demo --log-dir DIR`: without it the logs go to a temporary folder that the demo removes, and a
+    # run on the real SITL could not be studied afterwards.
+    from sitl_mock.cli import main
+
+    logs = tmp_path / "logs"
+    assert main(["demo", "--cycles", "1", "--log-dir", str(logs)]) == 0
+    flights = sorted(logs.glob("flight-*.csv"))
+    assert flights and flights[0].stat().st_size > 0

@@ -103,15 +103,17 @@ class ArduCopterSitl:
 
 def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: float = 0.5, config: str = "ardupilot",
                        echo=print, timeout_s: float | None = None,
-                       ship_circle_m: float = SHIP_CIRCLE_M) -> tuple[bool, str]:
-    """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line)."""
+                       ship_circle_m: float = SHIP_CIRCLE_M, log_dir: Path | None = None) -> tuple[bool, str]:
+    """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line). The
+    companion's flight logs go to log_dir, or to a temporary folder removed at the end."""
     wall0 = time.monotonic()
     sitl = ArduCopterSitl(binary, ship_speed_mps, ship_circle_m=ship_circle_m)
     attach = companion = None
-    log_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-")
+    own_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-") if log_dir is None else None
+    log_dir = Path(own_dir.name) if own_dir is not None else log_dir
     try:
         command = [sys.executable, "-m", "companion.cli", "run", "--connect", "tcp:127.0.0.1:5760", "--config", config,
-                   "--mission", "cycles", "--cycles", str(cycles), "--log-dir", log_dir.name]
+                   "--mission", "cycles", "--cycles", str(cycles), "--log-dir", str(log_dir)]
         echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a {ship_circle_m / 2:g} m "
              "circle")
         attach = Attach(frame_port=0, printer=lambda line: echo("attach: " + line))
@@ -131,7 +133,8 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
         if attach is not None:
             attach.close()
         sitl.stop()
-        log_dir.cleanup()
+        if own_dir is not None:
+            own_dir.cleanup()
     tds = attach.touchdowns
     landed = [td for td in tds if td.on_deck and td.t_disarm_s is not None and td.rode_away]
     errors = [td.error_m for td in landed]

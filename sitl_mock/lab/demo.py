@@ -172,8 +172,8 @@ class OutputRelay(threading.Thread):
 
 
 def main(speedup: float = DEFAULT_SPEEDUP, cycles: int = DEFAULT_CYCLES, config: str = "sim",
-         autopilot: str = "ardupilot") -> int:
-    ok, summary = run_demo(speedup, cycles, config=config, echo=lambda text: print(text, flush=True),
+         autopilot: str = "ardupilot", log_dir: Path | None = None) -> int:
+    ok, summary = run_demo(speedup, cycles, config=config, log_dir=log_dir, echo=lambda text: print(text, flush=True),
                            autopilot=autopilot)
     print(summary, flush=True)
     return 0 if ok else 1
