@@ -82,6 +82,8 @@ mission:                        # section 3.1
   final_gate_wait_max_s: 2.0      # waits, up to 2 s, while the gate holds the descent: the beyond_paper sweep's
                                   # deadline aborts, 0.24-0.53 m above the deck (docs/sweeps/beyond_paper-discussion.md)
   touchdown_range_m: 0.15         # the rangefinder's height above the skids (0 here) plus a margin
+  gps_loss_descent_mps: 1.0       # (ours) the GPS lost in the air: land at once, at 1 m/s or faster above 0.7 m; the
+                                  # EKF dead-reckons about 7 s before its failsafe lands where it is (real SITL: 8.2 s)
   touchdown_hold_position: true   # (ours) riding the deck, each setpoint also holds the vehicle where it is
                                   # (ArduCopter: BODY_NED position offset 0): with velocity only, GUIDED's position
                                   # target ran ahead of the carried vehicle on a turning or accelerating deck and the

@@ -245,6 +245,14 @@ def test_lockstep_a_gps_lost_on_the_deck_holds_the_takeoff_until_it_is_back(loss
     assert result.acted == "companion" and "held the takeoff" in result.companion
 
 
+@pytest.mark.parametrize("state", ["tracking", "landing"])
+def test_lockstep_a_gps_lost_in_the_air_lands_on_the_deck_before_the_ekf_failsafe(state):
+    # 20 s without GPS: the EKF failsafe's LAND 8.2 s in. Landing at the paper's 0.3 m/s it came first and put
+    # the UAV on the ground beside the moving deck (0 of 5 in both states); landing at once at 1 m/s, it does not.
+    result = run_trial(Trial("GPS loss", "severe", state, seed=1))
+    assert result.safe and result.outcome.startswith("on the deck") and result.acted == "companion"
+
+
 def test_gps_raw_int_without_a_3d_fix_is_a_problem_and_no_receiver_is_not():
     assert GpsStatus(0.0, mavlink.GPS_FIX_TYPE_NO_GPS).problem is None         # a GPS-free setup
     assert GpsStatus(0.0, mavlink.GPS_FIX_TYPE_3D_FIX).problem is None

@@ -81,6 +81,20 @@ def test_land_signal_starts_landing_at_0_3_mps_then_2_mps_below_0_7_m():
     assert m.step(inputs(0.2, height_m=0.6, range_m=0.6)).vz_mps == 2.0
 
 
+def test_a_gps_lost_in_the_air_lands_at_once_and_faster_with_the_gate_kept():
+    # The EKF dead-reckons about 7 s, then its failsafe lands wherever the vehicle is (real SITL: 8.2 s); the
+    # paper's 0.3 m/s takes 11 s from 4 m. gps_loss_descent_mps 0 (the dataclass, `paper`): no such rule.
+    assert mission().step(inputs(0.1, gps_lost=True)).state == State.TRACKING
+    m = Mission(MissionConfig(gps_loss_descent_mps=1.0),
+                ControlConfig(descent_full_error_m=0.15, descent_hold_error_m=0.3), State.TRACKING)   # default's gate
+    m.m.last_seen_t, m.m.ready_to_land = 0.0, True
+    out = m.step(inputs(0.1, gps_lost=True))
+    assert out.state == State.LANDING and out.vz_mps == 1.0 and out.horizontal
+    assert m.step(inputs(0.2, gps_lost=True, measured_error_m=0.225)).vz_mps == pytest.approx(0.5)  # the gate
+    assert m.step(inputs(0.3, gps_lost=True, height_m=0.6, range_m=0.6)).vz_mps == 2.0             # below the switch
+    assert m.step(inputs(0.4, height_m=3.0, range_m=3.0)).vz_mps == 0.3                            # the GPS back
+
+
 def test_loss_for_more_than_half_a_second_relocalizes_from_tracking_and_landing():
     for state in (State.TRACKING, State.LANDING):
         m = mission(state)

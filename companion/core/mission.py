@@ -110,6 +110,9 @@ class MissionConfig:
                                            # also holds the vehicle's own position, on an autopilot that takes one
                                            # (AutopilotProfile.anchors_position): its position target cannot run
                                            # ahead of the carried vehicle
+    gps_loss_descent_mps: float = 0.0      # the GPS lost in the air (GPS_RAW_INT without a 3D fix): land at once, at
+                                           # least this fast above descent_switch_m; 0: no such rule. The real
+                                           # SITL's EKF dead-reckoned 7 s, then its failsafe landed where it was
     touchdown_confirm_s: float = 8.0       # contact without ON_GROUND this long: climb off and land again (the
                                            # real SITL, ship at 1 m/s: ON_GROUND 2.1-4.9 s after contact)
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
@@ -206,6 +209,7 @@ class MissionInputs:
     final_entry_m: float = 0.0              # the whole deck fits in the view above this height
     on_ground_reading: bool = False         # the rangefinder reads the ground beside the deck, not the deck
     on_deck_reading: bool = False           # it reads the deck, told by the altitude above home (fused height)
+    gps_lost: bool = False                  # the autopilot's GPS has no 3D fix (Health.gps_problem)
 
 
 @dataclass(frozen=True)
@@ -358,6 +362,8 @@ class Mission:
                 m.ready_to_land = True
             if Signal.LAND in x.signals and m.ready_to_land:
                 self._go(State.LANDING, events, "land signal")
+            elif self._gps_rule(x) and m.ready_to_land:
+                self._go(State.LANDING, events, "GPS lost: landing now, before the EKF failsafe lands elsewhere")
             else:
                 vz = hold_height_vz(self.control, x.height_m, self.control.tracking_height_m) if x.height_m is not None else 0.0
                 return self._out(vz, True, requests, events)
@@ -413,6 +419,9 @@ class Mission:
             # The rate waits for the horizontal error, in the final descent too (its deadline then climbs off:
             # a deck speeding up under the final 2 m/s ran the UAV over its edge onto the ground).
             vz = landing_vz(self.control, rng if rng is not None else math.inf, m.last_error_m)
+            if self._gps_rule(x) and (rng is None or rng > self.control.descent_switch_m):
+                # The dead reckoning's seconds are short: the paper's 0.3 m/s takes 11 s from 4 m. The gate stays.
+                vz = max(vz, c.gps_loss_descent_mps * descent_share(self.control, m.last_error_m))
             if backing_off:
                 vz = -self.control.descent_backoff_mps
             # The rangefinder reads the deck, contact not yet confirmed: ride (a stop would brake against the
@@ -420,6 +429,9 @@ class Mission:
             return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)
 
         return self._out(None, False, requests, events)
+
+    def _gps_rule(self, x: MissionInputs) -> bool:
+        return x.gps_lost and self.config.gps_loss_descent_mps > 0.0
 
     def _landing_error_too_large(self, x: MissionInputs) -> bool:
         """The error trigger of section 3.1, held for landing_error_persist_s: a frame without a measurement

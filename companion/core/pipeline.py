@@ -52,6 +52,7 @@ class Observation:
     detection: Detection | None = None
     signals: frozenset[Signal] = frozenset()
     latency_s: float = 0.0                                # the frame's age when this step's command leaves
+    gps_lost: bool = False                                # the autopilot's GPS has no 3D fix
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,7 @@ class Pipeline:
             final_entry_m=self._final_entry_m,
             on_ground_reading=height is not None and height.source == "ground",
             on_deck_reading=height is not None and height.by_altitude and height.source == "deck",
+            gps_lost=obs.gps_lost,
         ))
 
         error = self._target_error(estimate, tel) if out.horizontal else None

@@ -241,7 +241,8 @@ class Supervisor:
             signals |= self._cycle_signals(x)
         before = self.state
         command = self.pipeline.step(Observation(t, tel, x.frame, signals=frozenset(signals),
-                                                 latency_s=x.frame_latency_s))
+                                                 latency_s=x.frame_latency_s,
+                                                 gps_lost=x.health.gps_problem is not None))
         if command.state != before:
             self._touched_down = before == State.LANDING and command.state == State.LANDED
         if self.cycles is not None:
