@@ -206,17 +206,31 @@ def test_in_contact_the_uav_rides_with_its_own_velocity_not_the_estimate_of_a_de
     assert down == MissionConfig().touchdown_press_mps
 
 
-@pytest.mark.parametrize("config, profile, anchored", [("default", ARDUPILOT, True), ("default", PX4, False),
-                                                     ("paper", ARDUPILOT, False)])
+# Where the held position applies: default on ArduPilot; not PX4 (no such offset), not the paper (velocity only).
+HOLD_CASES = pytest.mark.parametrize("config, profile, anchored", [("default", ARDUPILOT, True),
+                                                                   ("default", PX4, False), ("paper", ARDUPILOT, False)])
+
+
+def landing_pipeline(config: str, profile) -> Pipeline:
+    pipeline = Pipeline(load_config(config), State.LANDING, profile)
+    pipeline.mission.m.last_seen_t = 0.0
+    return pipeline
+
+
+def filled(bgr: tuple[int, int, int]) -> np.ndarray:
+    frame = np.zeros((480, 640, 3), np.uint8)
+    frame[:] = bgr
+    return frame
+
+
+@HOLD_CASES
 def test_in_contact_the_ride_holds_the_uav_where_it_is_on_an_autopilot_that_takes_it(config, profile, anchored):
     # mission.touchdown_hold_position (default's): a BODY_NED position offset anchors ArduCopter's GUIDED position
     # target on the carried UAV, horizontally where it is, vertically the press's distance since contact below it.
     # PX4 has no such offset; the paper's configuration keeps velocity only.
-    pipeline = Pipeline(load_config(config), State.LANDING, profile)
-    pipeline.mission.m.last_seen_t = 0.0
+    pipeline = landing_pipeline(config, profile)
     pipeline.mission.m.contact_t = 0.9
-    grass = np.zeros((480, 640, 3), np.uint8)
-    grass[:] = (40, 120, 40)
+    grass = filled((40, 120, 40))
     tel = Telemetry(p_local=(0.0, 0.0, -0.5), v_local=(0.9, 0.4, 0.0), range_m=0.2, range_age_s=0.0,
                     range_min_m=0.2, alt_above_home_m=0.0, armed=True, mode=profile.control_mode,
                     landed_state=LANDED_IN_AIR)
@@ -226,18 +240,15 @@ def test_in_contact_the_ride_holds_the_uav_where_it_is_on_an_autopilot_that_take
     assert (command.anchor.offset if command.anchor else None) == (pytest.approx((0.0, 0.0, press * 0.1)) if anchored else None)
 
 
-@pytest.mark.parametrize("config, profile, anchored", [("default", ARDUPILOT, True), ("default", PX4, False),
-                                                     ("paper", ARDUPILOT, False)])
+@HOLD_CASES
 def test_the_held_position_starts_with_the_final_descent_not_at_the_contact(config, profile, anchored):
     # The change of ArduCopter's GUIDED submode (velocity to position+velocity) sets its velocity integrator to
     # the acceleration it demands then: made in the contact's transient it held up to 15 degrees of lean on the
     # deck. So the anchor (the UAV's own position, nothing below it yet) starts where the final descent does, and
     # not above it.
-    pipeline = Pipeline(load_config(config), State.LANDING, profile)
-    pipeline.mission.m.last_seen_t = 0.0
+    pipeline = landing_pipeline(config, profile)
     pipeline.mission.m.last_error_m = 0.05
-    deck = np.zeros((480, 640, 3), np.uint8)
-    deck[:] = (0, 0, 230)                                   # the view all deck: seen, but no whole deck to measure
+    deck = filled((0, 0, 230))                              # the view all deck: seen, but no whole deck to measure
     final_descent = pipeline.config.mission.final_descent
 
     def at(t: float, range_m: float):
