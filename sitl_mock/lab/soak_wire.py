@@ -1,10 +1,10 @@
 """The soak over the wire: the companion as its own process flying the mock over TCP MAVLink and the camera
 stream for hours of simulated time, sped up, with its memory, tasks and logs sampled; resumable.
 
-Usage: python -m sitl_mock.lab.soak_wire --state DIR [--cycles 260] [--speedup 3] [--sample-s 30]
+Usage: python -m sitl_mock.lab.soak_wire --state DIR [--cycles 285] [--speedup 3] [--sample-s 30]
 
 Flies what `sitl-mock demo` flies (the mock's default scenario with a battery that lasts the soak, the
-companion's `sim` configuration, the paper's automated cycles) for --cycles cycles, about 28 s of simulated time each: 260 make two hours. Every
+companion's `sim` configuration, the paper's automated cycles) for --cycles cycles, about 25.4 s of simulated time each (measured: 260 cycles flew 6594 s): 285 make two hours. Every
 --sample-s of wall time a line goes to DIR/samples.jsonl: the leg, wall and simulated time, the companion
 process's resident memory (VmRSS, read from /proc by this process), its asyncio task count (from its
 "health:" line, which DIR/companion.yaml asks for every --sample-s), and the size of its log folder. A leg
@@ -38,13 +38,13 @@ from sitl_mock.lab.scenarios import load_scenario
 from sitl_mock.lab.soak import claim_state, jsonl_lines, rss_growth, soak_scenario
 from sitl_mock.wire.runner import Runner
 
-CYCLE_SIM_S = 28.0          # one cycle's simulated time, about (takeoff, 10 s, landing, 1 s rest)
+CYCLE_SIM_S = 25.4          # one cycle's simulated time, measured (takeoff, 10 s, landing, 1 s rest)
 _HEALTH = re.compile(r"health: (\d+) asyncio tasks")
 
 
 @dataclass(frozen=True)
 class WireSoakSettings:
-    cycles: int = 260
+    cycles: int = 285
     speedup: float = 3.0
     sample_s: float = 30.0
     config: str = "sim"
