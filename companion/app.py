@@ -326,13 +326,15 @@ class Service:
             raise _LinkLost(f"no heartbeat for {link.heartbeat_age_s():.1f} s")
 
     def _health(self, link: MavlinkLink, now: float) -> Health:
-        position, rangefinder, battery, ekf = link.local_position, link.rangefinder, link.battery, link.ekf
+        position, rangefinder, battery, ekf, gps = link.local_position, link.rangefinder, link.battery, link.ekf, link.gps
         return Health(
             heartbeat_age_s=link.heartbeat_age_s(),
             vehicle_known=link.vehicle is not None,
             position_age_s=now - position.t if position is not None else math.inf,
             ekf_problem=ekf.problem if ekf is not None else None,
-            gps_problem=link.gps.problem if link.gps is not None else None,
+            gps_problem=gps.problem if gps is not None else None,
+            ekf_report_age_s=now - ekf.t if ekf is not None and ekf.t is not None else 0.0,
+            gps_report_age_s=now - gps.t if gps is not None and gps.t is not None else 0.0,
             range_age_s=abs(now - rangefinder.t) if rangefinder is not None else math.inf,
             range_min_m=rangefinder.min_m if rangefinder is not None else 0.0,
             frame_age_s=self.camera.frozen_for_s(now) if self.camera is not None else math.inf,

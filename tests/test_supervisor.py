@@ -50,6 +50,18 @@ def test_a_takeoff_is_denied_with_every_reason_when_preflight_fails():
     assert d.state == State.LANDED and not d.requests
 
 
+def test_a_takeoff_is_denied_when_the_ekf_or_gps_reports_stopped_coming_and_accepted_once_fresh():
+    s = supervisor()
+    s.start(0.0, ground())
+    limit = CONFIG.service.safety.max_status_age_s
+    d = s.step(inputs(0.0, ground(), Signal.TAKEOFF, ekf_report_age_s=limit + 0.5, gps_report_age_s=limit + 1.0))
+    (ack,) = d.acks
+    assert ack.result == AckResult.DENIED
+    assert "EKF_STATUS_REPORT stale" in ack.reason and "GPS_RAW_INT stale" in ack.reason
+    d = s.step(inputs(DT, ground(), Signal.TAKEOFF, ekf_report_age_s=0.5, gps_report_age_s=0.5))
+    assert [a.result for a in d.acks] == [AckResult.ACCEPTED]
+
+
 def test_land_and_abort_out_of_turn_are_rejected_with_the_state():
     s = supervisor()
     s.start(0.0, ground())

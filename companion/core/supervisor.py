@@ -56,6 +56,7 @@ class SafetySettings:
     max_position_age_s: float = 0.5           # LOCAL_POSITION_NED: the EKF's world frame
     max_range_age_s: float = 1.0              # DISTANCE_SENSOR
     max_frame_age_s: float = 0.5
+    max_status_age_s: float = 3.0             # EKF_STATUS_REPORT, GPS_RAW_INT once reported (asked for at 2 Hz)
     # Who may send takeoff, land and abort: MAVLink (system, component) ids; by default a ground station's
     # (255, 190), as `companion signal` sends. A filter against accidents, not security: anyone can claim 255.
     operator_system_ids: tuple[int, ...] = (255,)
@@ -72,7 +73,7 @@ class SafetySettings:
             if not ids or not all(float(i).is_integer() and 1 <= i <= 255 for i in ids):
                 raise ValueError(f"{name}: must be a non-empty list of MAVLink ids 1..255, got {list(ids)}")
         for name in ("camera_hold_after_s", "max_heartbeat_age_s", "max_position_age_s", "max_range_age_s",
-                     "max_frame_age_s"):
+                     "max_frame_age_s", "max_status_age_s"):
             require_positive(name, getattr(self, name))
 
 
@@ -95,6 +96,8 @@ class Health:
     position_age_s: float = 0.0                  # LOCAL_POSITION_NED
     ekf_problem: str | None = None               # why the EKF is not healthy, None if it is (or unknown)
     gps_problem: str | None = None               # a GPS without a 3D fix, None if it has one (or there is none)
+    ekf_report_age_s: float = 0.0                # since the last EKF_STATUS_REPORT (0: the autopilot sends none)
+    gps_report_age_s: float = 0.0                # since the last GPS_RAW_INT (0: the autopilot sends none)
     range_age_s: float = 0.0                     # DISTANCE_SENSOR
     range_min_m: float = 0.0                     # its min_distance: it cannot read closer than this
     frame_age_s: float = 0.0                     # since the camera's last frame
@@ -377,6 +380,10 @@ class Supervisor:
             problems.append(h.ekf_problem)
         if h.gps_problem is not None:
             problems.append(h.gps_problem)      # the EKF dead-reckons for seconds, then its failsafe lands
+        # A report that stopped coming says nothing of now: its last good news must not let a takeoff through.
+        for name, age in (("EKF_STATUS_REPORT", h.ekf_report_age_s), ("GPS_RAW_INT", h.gps_report_age_s)):
+            if age > s.max_status_age_s:
+                problems.append(f"{name} stale ({age:.1f} s old)")
         if h.range_age_s > s.max_range_age_s:
             problems.append("rangefinder silent")
         elif h.range_min_m > self.config.mission.touchdown_range_max_m:
