@@ -121,8 +121,9 @@ def test_tracker_falls_back_to_global_position_int():
 
 
 def _fly_and_land(judge: TouchdownJudge, deck: DeckState, land_fwd: float, land_right: float,
-                  ride: bool = True, dt: float = 0.1) -> None:
-    """Descend at 0.4 m/s onto the deck at (fwd, right) of its centre, get ON_GROUND 1 s later, disarm, ride."""
+                  ride: bool = True, dt: float = 0.1, v_error=(0.0, 0.0), slide_fwd_mps: float = 0.0) -> None:
+    """Descend at 0.4 m/s onto the deck at (fwd, right) of its centre, get ON_GROUND 1 s later, disarm, ride;
+    v_error is added to the velocity reported while on the deck, slide_fwd_mps slides it forward on the deck."""
     t, h = 0.0, 2.0
     c, s = math.cos(deck.yaw), math.sin(deck.yaw)
     armed, landed = True, 2
@@ -139,7 +140,11 @@ def _fly_and_land(judge: TouchdownJudge, deck: DeckState, land_fwd: float, land_
             landed = MAV_LANDED_STATE_ON_GROUND
         if t_contact is not None and t > t_contact + 1.2:
             armed = False
+        if t_contact is not None:
+            n, e = n + c * slide_fwd_mps * (t - t_contact), e + s * slide_fwd_mps * (t - t_contact)
         vn, ve = (d.vn, d.ve) if ride or t_contact is None else (0.0, 0.0)
+        if t_contact is not None:
+            vn, ve = vn + v_error[0], ve + v_error[1]
         if not ride and t_contact is not None:
             d0 = deck.at(t_contact)  # left behind where it touched down
             n, e = d0.north + c * land_fwd - s * land_right, d0.east + s * land_fwd + c * land_right
@@ -177,6 +182,20 @@ def test_judge_rotated_deck_off_and_left_behind():
     assert td2.rode_away is False and td2.outcome == "fell off"
     s = summary_line(judge.touchdowns + judge2.touchdowns)
     assert s.startswith("touchdowns: 2, on deck 1/2") and "rode away 1/2" in s
+
+
+def test_judge_tells_riding_by_positions_not_by_a_misreported_velocity():
+    # ArduCopter's SITL with its GPS off: SIM_STATE's velocity 0.19-0.21 m/s off the deck's while the drone rode it.
+    deck = DeckState(0.0, 0.0, 0.0, 0.5, vn=0.4, ve=0.3)
+    judge = TouchdownJudge(platform_size_m=1.0)
+    _fly_and_land(judge, deck, 0.1, 0.0, v_error=(-0.13, -0.16))
+    (td,) = judge.touchdowns
+    assert td.rode_away is True and td.outcome == "rode away" and td.ride_drift_m == pytest.approx(0.0, abs=1e-9)
+    # Sliding 0.1 m/s towards the deck's front: still on it after 5 s of riding, but not moving with it.
+    judge = TouchdownJudge(platform_size_m=1.0)
+    _fly_and_land(judge, deck, -0.3, 0.0, slide_fwd_mps=0.1)
+    (td,) = judge.touchdowns
+    assert td.on_deck and td.rode_away is False and td.outcome == "left behind"
 
 
 def test_judge_ignores_start_on_deck_and_counts_on_ground():

@@ -398,7 +398,7 @@ class Touchdown:
     t_disarm_s: float | None = None
     rode_away: bool | None = None        # disarmed, it stayed on the deck and moved with it (see TouchdownJudge)
     ride_error_m: float | None = None    # the largest distance from the deck centre while riding
-    ride_speed_mps: float | None = None  # the drone's ground speed at the last riding sample
+    ride_drift_m: float | None = None    # how far it moved on the deck (relative to the deck) while riding
     ride_s: float = 0.0                  # how long it was seen riding
     outcome: str = "pending"             # "rode away", "fell off", "took off", "not disarmed", "pending"
 
@@ -425,6 +425,13 @@ def summary_line(touchdowns: Sequence[Touchdown]) -> str:
             f"max {errors.max():.3f} m, rode away {rode}/{judged} judged")
 
 
+def _in_deck_frame(v: VehiclePose, deck: DeckState) -> tuple[float, float]:
+    """(forward, right) of the drone from the deck's centre, in the deck's heading frame."""
+    dn, de = v.north - deck.north, v.east - deck.east
+    c, s = math.cos(deck.yaw), math.sin(deck.yaw)
+    return c * dn + s * de, -s * dn + c * de
+
+
 class TouchdownJudge:
     """Detects touchdowns from true samples and judges them.
 
@@ -433,12 +440,17 @@ class TouchdownJudge:
     under contact_vz_mps, or the land detector saying ON_GROUND. After the
     disarm, until ride_check_s later or the next arming (the paper's cycles rest
     1 s), every sample must be on the deck (inside its square) and moving with
-    it (ground speed within ride_speed_tol_mps of the deck's); riding so for at
-    least min_ride_s means it rode away.
+    it (where it sits on the deck within ride_drift_m of where it sat at the
+    disarm); riding so for at least min_ride_s means it rode away.
+
+    Moving with it is told by positions, not velocities: on ArduCopter's SITL
+    with its GPS off (SIM_GPS1_ENABLE 0), SIM_STATE's velocity of a drone riding
+    the deck pointed 20 degrees off the deck's, 0.19 m/s apart, while its
+    position kept within 5 cm of the deck's.
     """
 
     def __init__(self, platform_size_m: float = 1.0, contact_m: float = 0.1, contact_vz_mps: float = 0.5,
-                 airborne_m: float = 0.3, ride_check_s: float = 5.0, ride_speed_tol_mps: float = 0.2,
+                 airborne_m: float = 0.3, ride_check_s: float = 5.0, ride_drift_m: float = 0.25,
                  min_ride_s: float = 0.5,
                  on_touchdown: Callable[[Touchdown], None] | None = None):
         self.platform_size_m = platform_size_m
@@ -446,12 +458,13 @@ class TouchdownJudge:
         self.contact_vz_mps = contact_vz_mps
         self.airborne_m = airborne_m
         self.ride_check_s = ride_check_s
-        self.ride_speed_tol_mps = ride_speed_tol_mps
+        self.ride_drift_m = ride_drift_m
         self.min_ride_s = min_ride_s
         self.on_touchdown = on_touchdown  # called when a touchdown is final
         self.touchdowns: list[Touchdown] = []
         self._airborne = False
         self._open: Touchdown | None = None
+        self._seat: tuple[float, float] = (0.0, 0.0)   # the open touchdown's place on the deck at its disarm
 
     def update(self, vehicle: VehiclePose, deck: DeckState, armed: bool | None = None,
                landed_state: int | None = None) -> None:
@@ -474,11 +487,9 @@ class TouchdownJudge:
     def _contact(self, v: VehiclePose, deck: DeckState, by: str, on_ground: bool) -> None:
         if self._open is not None:
             self._finish(self._open, "took off" if self._open.t_disarm_s is None else self._open.outcome)
-        dn, de = v.north - deck.north, v.east - deck.east
-        c, s = math.cos(deck.yaw), math.sin(deck.yaw)
-        fwd, right = c * dn + s * de, -s * dn + c * de
+        fwd, right = _in_deck_frame(v, deck)
         td = Touchdown(len(self.touchdowns), v.t_s, by, v.north, v.east, deck.north, deck.east,
-                       math.hypot(dn, de), fwd, right, deck.pose().contains(v.north, v.east, self.platform_size_m),
+                       math.hypot(fwd, right), fwd, right, deck.pose().contains(v.north, v.east, self.platform_size_m),
                        v.vd, t_on_ground_s=v.t_s if on_ground else None)
         self.touchdowns.append(td)
         self._open = td
@@ -490,6 +501,7 @@ class TouchdownJudge:
         if td.t_disarm_s is None:
             if armed is False:
                 td.t_disarm_s = v.t_s
+                self._seat = _in_deck_frame(v, deck)
             elif h > self.airborne_m and not on_ground:
                 self._finish(td, "took off")
             return
@@ -498,13 +510,14 @@ class TouchdownJudge:
             self._finish(td, "rode away" if td.rode_away else "not judged: armed again at once")
             return
         on = deck.pose().contains(v.north, v.east, self.platform_size_m)
-        with_it = math.hypot(v.vn - deck.vn, v.ve - deck.ve) < self.ride_speed_tol_mps
-        if not (on and with_it):
+        fwd, right = _in_deck_frame(v, deck)
+        drift = math.hypot(fwd - self._seat[0], right - self._seat[1])
+        if not (on and drift < self.ride_drift_m):
             td.rode_away = False
             self._finish(td, "fell off" if not on else "left behind")
             return
         td.ride_error_m = max(td.ride_error_m or 0.0, math.hypot(v.north - deck.north, v.east - deck.east))
-        td.ride_speed_mps = math.hypot(v.vn, v.ve)
+        td.ride_drift_m = max(td.ride_drift_m or 0.0, drift)
         td.ride_s = v.t_s - td.t_disarm_s
 
     def _finish(self, td: Touchdown, outcome: str) -> None:
