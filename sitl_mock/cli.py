@@ -159,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--ship-circle", type=_positive_float, default=24.0, metavar="M",
                       help="with --ardupilot: the diameter of the ship's circle, SIM_SHIP_PSIZE (default 24: 12 m "
                            "radius; 200 for the 100 m circle of the fast-deck targets)")
+    demo.add_argument("--gps-off-in-tracking", type=_positive_float, default=None, metavar="S",
+                      help="with --ardupilot: turn the SITL's GPS off (SIM_GPS1_ENABLE 0, for the rest of the run) S "
+                           "seconds after the companion first reaches TRACKING; the companion should land on the "
+                           "deck before ArduCopter's EKF failsafe lands elsewhere (about 8 s)")
     demo.add_argument("--log-dir", default=None, metavar="DIR",
                       help="keep the companion's flight logs (one CSV a flight) in DIR; by default they go to a "
                            "temporary folder, removed at the end")
@@ -317,6 +321,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"{PROG} demo: error: {args.log_dir}: {exc.strerror or exc}", file=sys.stderr)
             return 2
+    if args.ardupilot is None and args.gps_off_in_tracking is not None:
+        print(f"{PROG} demo: error: --gps-off-in-tracking needs --ardupilot (in the mock, a GPS loss is "
+              "ekf.gps_losses in a faults file: sitl-mock --faults FILE)", file=sys.stderr)
+        return 2
     if args.ardupilot is None:
         from sitl_mock.lab.demo import main as demo_main
         return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim",
@@ -325,7 +333,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",
                                          echo=lambda text: print(text, flush=True), ship_circle_m=args.ship_circle,
-                                         log_dir=log_dir)
+                                         log_dir=log_dir, gps_off_in_tracking_s=args.gps_off_in_tracking)
     except SitlError as exc:
         print(f"{PROG} demo: {exc}", file=sys.stderr)
         return 2

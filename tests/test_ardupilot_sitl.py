@@ -14,6 +14,19 @@ def test_a_full_cycle_on_the_real_arducopter_lands_disarms_on_the_deck_and_rides
     assert ok, summary + "\n" + "\n".join(lines[-40:])
 
 
+def test_a_gps_lost_while_tracking_on_the_real_arducopter_lands_on_the_deck_before_its_ekf_failsafe(arducopter_sitl):
+    # 0.5 s into TRACKING the SITL's GPS goes for good; the EKF failsafe would switch to LAND about 8 s later
+    # (the test below), wherever the drone is. Measured: TRACKING -> LANDING 0.3 s after, contact 5.7 s after.
+    binary, _ = arducopter_sitl
+    lines = []
+    ok, summary = run_ardupilot_demo(binary, cycles=1, ship_speed_mps=0.5, echo=lines.append,
+                                     gps_off_in_tracking_s=0.5)
+    assert any("SIM_GPS1_ENABLE 0 sent" in line for line in lines)
+    assert any("TRACKING -> LANDING: GPS lost" in line for line in lines), "\n".join(lines[-40:])
+    assert not any("EKF Failsafe" in line for line in lines)
+    assert ok, summary + "\n" + "\n".join(lines[-40:])
+
+
 def test_a_gps_loss_in_a_guided_hover_ends_in_the_ekf_failsafe_s_land_after_dead_reckoning(arducopter_sitl):
     # What the mock's gps_losses fault models (sitl_mock/sim/faults.py): no GPS, the EKF dead-reckons with its
     # variances low, and about 8 s later ArduCopter's EKF failsafe (FS_EKF_ACTION 1) switches GUIDED to LAND.

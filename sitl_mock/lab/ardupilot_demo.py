@@ -22,6 +22,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -101,11 +102,34 @@ class ArduCopterSitl:
         self._dir.cleanup()
 
 
+def _gps_off_in_tracking(attach: Attach, delay_s: float, echo):
+    """An echo that, on the companion's first `-> TRACKING`, turns the SITL's GPS off delay_s later."""
+    started = threading.Event()
+
+    def gps_off() -> None:
+        try:
+            ok = attach.set_param("SIM_GPS1_ENABLE", 0)
+        except OSError:                      # the run ended first
+            ok = False
+        echo(f"sitl-mock demo: SIM_GPS1_ENABLE 0 {'sent' if ok else 'NOT sent: attach not connected'}")
+
+    def watch(line: str) -> None:
+        echo(line)
+        if "-> TRACKING" in line and not started.is_set():
+            started.set()
+            timer = threading.Timer(delay_s, gps_off)
+            timer.daemon = True
+            timer.start()
+    return watch
+
+
 def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: float = 0.5, config: str = "ardupilot",
                        echo=print, timeout_s: float | None = None,
-                       ship_circle_m: float = SHIP_CIRCLE_M, log_dir: Path | None = None) -> tuple[bool, str]:
+                       ship_circle_m: float = SHIP_CIRCLE_M, log_dir: Path | None = None,
+                       gps_off_in_tracking_s: float | None = None) -> tuple[bool, str]:
     """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line). The
-    companion's flight logs go to log_dir, or to a temporary folder removed at the end."""
+    companion's flight logs go to log_dir, or to a temporary folder removed at the end. gps_off_in_tracking_s:
+    the SITL's GPS is turned off (SIM_GPS1_ENABLE 0, for good) that long after the companion first says TRACKING."""
     wall0 = time.monotonic()
     sitl = ArduCopterSitl(binary, ship_speed_mps, ship_circle_m=ship_circle_m)
     attach = companion = None
@@ -120,7 +144,8 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
         host, port = attach.frame_address
         command += ["--camera", f"sim:{host}:{port}"]
         echo("sitl-mock demo: starting " + " ".join(command[2:]))
-        companion = CompanionProcess(command, echo)
+        watch = echo if gps_off_in_tracking_s is None else _gps_off_in_tracking(attach, gps_off_in_tracking_s, echo)
+        companion = CompanionProcess(command, watch)
         attach.start()                       # 5763 opens once the companion is on 5760
         code = companion.wait(timeout_s if timeout_s is not None else BOOT_S + CYCLE_S * cycles)
         deadline = time.monotonic() + RIDE_JUDGED_S     # the last landing's ride is judged 5 s after its disarm

@@ -621,6 +621,17 @@ class Attach(BackgroundLoop):
         with self._lock:
             return self.tracker.vehicle_at(t_s)
 
+    def set_param(self, name: str, value: float) -> bool:
+        """PARAM_SET on the SITL (e.g. SIM_GPS1_ENABLE 0 to take its GPS away); False if not connected yet."""
+        from pymavlink import mavutil
+        with self._lock:
+            conn = self._conn
+            if conn is None:
+                return False
+            conn.mav.param_set_send(conn.target_system or 1, conn.target_component or 1, name.encode(), float(value),
+                                    mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            return True
+
     def _report(self, td: Touchdown) -> None:
         if self.printer is not None:
             self.printer(td.line())
