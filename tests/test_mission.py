@@ -43,8 +43,9 @@ def test_takeoff_asks_for_guided_then_arming_then_nav_takeoff():
     assert [r.kind for r in out.requests] == ["arm"]
     out = m.step(inputs(0.2, **ground))
     assert list(out.requests) == [Takeoff(4.0)]
-    assert m.step(inputs(0.3, **ground)).requests == ()      # not repeated before the retry time
-    assert [r.kind for r in m.step(inputs(1.3, **ground)).requests] == ["takeoff"]
+    # Not repeated while the motors spool up on the deck (ON_GROUND for 2-3 s on ArduCopter), then repeated.
+    assert all(m.step(inputs(t, **ground)).requests == () for t in (0.3, 1.3, 2.3, 5.1))
+    assert [r.kind for r in m.step(inputs(5.3, **ground)).requests] == ["takeoff"]
 
 
 def test_airborne_takeoff_climbs_at_1_mps_following_the_platform_once_seen_or_estimated():

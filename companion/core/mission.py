@@ -58,7 +58,7 @@ from enum import Enum
 
 from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.control import ControlConfig, descent_share, hold_height_vz, landing_vz
-from companion.core.requests import AutopilotRequest, Disarm
+from companion.core.requests import AutopilotRequest, Disarm, Takeoff
 
 # Riding in contact with the position held (touchdown_hold_position), the target is the press's distance since
 # contact below the UAV, up to this many seconds of it: enough to hold the throttle at its lower limit (ArduCopter
@@ -125,6 +125,8 @@ class MissionConfig:
     final_ground_persist_s: float = 0.1    # the rangefinder on the ground (not the deck) this long: abort
     deck_fill_fraction: float = 0.5        # a view this much deck-coloured counts as seeing the deck
     request_retry_s: float = 1.0           # repeat an autopilot request that has not taken effect
+    takeoff_retry_s: float = 5.0           # NAV_TAKEOFF's: ArduCopter's SITL spooled up 2-3 s on the deck before the
+                                           # landed state left ON_GROUND, and answered a repeat once off it FAILED
 
     def __post_init__(self) -> None:
         if not 0.0 < self.touchdown_confirm_s < math.inf:
@@ -134,6 +136,9 @@ class MissionConfig:
         for name in ("final_vertical_accel_mps2", "final_gate_wait_max_s"):
             if not 0.0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"mission.{name}: must be 0 (off) or a positive number, got {getattr(self, name)!r}")
+        for name in ("request_retry_s", "takeoff_retry_s"):
+            if not 0.0 < getattr(self, name) < math.inf:
+                raise ValueError(f"mission.{name}: must be a positive number of seconds, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -270,7 +275,8 @@ class Mission:
 
     def _request(self, t: float, request: AutopilotRequest) -> AutopilotRequest | None:
         last = self.m.last_request.get(type(request))
-        if last is not None and t - last < self.config.request_retry_s:
+        retry_s = self.config.takeoff_retry_s if isinstance(request, Takeoff) else self.config.request_retry_s
+        if last is not None and t - last < retry_s:
             return None
         self.m.last_request[type(request)] = t
         return request
