@@ -136,7 +136,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     from companion.core.detection import PlatformDetector
     from companion.tools import FrameSource, ToolError, annotate, describe, prepare_folder, quiet_opencv, write_png
 
-    detector = PlatformDetector(load_config(args.config).detection)
+    config = load_config(args.config)
+    detector = PlatformDetector(config.detection, lens=config.camera.lens())     # as the pipeline's
     quiet_opencv()
     found = count = 0
     try:

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import pytest
 
-from sitl_mock.lab.detection_matrix import ONE_AT_A_TIME, Cell, score
+import dataclasses
+
+from companion.core.config import CoreConfig
+from companion.core.detection import PlatformDetector
+from companion.core.pipeline import Pipeline
+from sitl_mock.lab.detection_matrix import ONE_AT_A_TIME, Cell, camera_configs, score
 
 # Floors, with a margin below what was measured (the worst cell: 100 % detected, p95 1.1 px, 1.6 cm).
 MIN_RATE = 0.95
@@ -18,3 +23,13 @@ def test_every_factor_keeps_the_deck_detected_and_its_centre_accurate(cell):
     s = score(cell, n=20)
     assert s.rate >= MIN_RATE, f"{cell.label()}: {s.detected}/{s.frames} detected"
     assert s.p95_px <= MAX_P95_PX and s.p95_m <= MAX_P95_M, (s.p95_px, s.p95_m)
+
+
+def test_the_pipeline_gives_its_detector_the_camera_s_calibration():
+    # A barrel lens (k1 -0.2) at 0.8 m bows the deck's sides: fitted straight in the image, it is never found.
+    cell = Cell(distorted=True, height_m=0.8, yaw_rel_deg=0.0)
+    _, _, model = camera_configs(cell)
+    assert score(cell, n=5, detector=PlatformDetector()).rate == 0.0
+    pipeline = Pipeline(dataclasses.replace(CoreConfig(), camera=model))
+    s = score(cell, n=5, detector=pipeline.colour)
+    assert s.rate == 1.0 and s.p95_px <= MAX_P95_PX

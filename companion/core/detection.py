@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import cv2
 import numpy as np
@@ -256,9 +256,16 @@ class PlatformDetector:
     (None): nothing in the frame then says where its centre is.
     """
 
-    def __init__(self, config: DetectionConfig | None = None):
+    def __init__(self, config: DetectionConfig | None = None, lens: tuple[np.ndarray, np.ndarray] | None = None):
+        """lens: the camera's calibration (K 3 x 3, OpenCV's distortion coefficients). With a distortion, the
+        deck's sides are fitted as straight lines in the undistorted image (a wide-angle lens bows them: with
+        k1 -0.2 the 1 m deck was found in none of the frames at 0.8 m), and its corners and centre are given
+        back in the camera's own pixels; without one, or for the Hough route, the image as it is."""
         self.config = config if config is not None else DetectionConfig()
         c = self.config
+        self._lens = None
+        if lens is not None and np.any(np.asarray(lens[1], float) != 0.0):
+            self._lens = (np.asarray(lens[0], float).reshape(3, 3), np.asarray(lens[1], float).ravel())
         self._hue_ranges = (
             (np.array([0, c.sat_min, c.val_min], np.uint8), np.array([c.hue_low_max, 255, 255], np.uint8)),
             (np.array([c.hue_high_min, c.sat_min, c.val_min], np.uint8), np.array([_MAX_HUE, 255, 255], np.uint8)),
@@ -501,14 +508,46 @@ class PlatformDetector:
     def _whole(self, mask, area, offset, expected_area_px) -> Detection | None:
         """A blob clear of the border: fit the quadrilateral, check the shape, take the centroid."""
         c = self.config
+        if self._lens is not None and c.method == "contours":
+            return self._whole_through_lens(mask, area, offset, expected_area_px)
         if expected_area_px is not None and not 1.0 / c.area_tolerance <= area / expected_area_px <= c.area_tolerance:
             return None
         blurred = cv2.GaussianBlur(mask, (c.blur_kernel_px, c.blur_kernel_px), c.blur_sigma_px)
         fit = _fit_by_contour(blurred, c) if c.method == "contours" else _fit_by_hough(blurred, mask, c)
         if fit is None:
             return None
+        return self._quadrilateral(fit, area, area, offset, expected_area_px)
+
+    def _whole_through_lens(self, mask, area, offset, expected_area_px) -> Detection | None:
+        """_whole in the undistorted image: the outline undistorted, then fitted, checked (the area too: the
+        expected area is a pinhole camera's) and measured there; corners and centre distorted back."""
+        c = self.config
+        K, dist = self._lens
+        blurred = cv2.GaussianBlur(mask, (c.blur_kernel_px, c.blur_kernel_px), c.blur_sigma_px)
+        outline = _outline(blurred)
+        if outline is None:
+            return None
+        points = outline.reshape(-1, 1, 2).astype(np.float64) + offset
+        straight = cv2.undistortPoints(points, K, dist, P=K).reshape(-1, 2)
+        straight_area = cv2.contourArea(straight.astype(np.float32))
+        if expected_area_px is not None and not (
+                1.0 / c.area_tolerance <= straight_area / expected_area_px <= c.area_tolerance):
+            return None
+        fit = _quadrilateral_of(straight.astype(np.float32), straight, c)
+        if fit is None:
+            return None
+        found = self._quadrilateral(fit, straight_area, area, (0.0, 0.0), expected_area_px)
+        if found is None:
+            return None
+        back = _distort_points([found.centroid_px, *found.corners_px], K, dist)
+        return replace(found, centroid_px=back[0], corners_px=tuple(back[1:]))
+
+    def _quadrilateral(self, fit, shape_area, mask_area, offset, expected_area_px) -> Detection | None:
+        """A detection from a fitted quadrilateral whose mask is shape_area (in the fit's pixels) and mask_area
+        (in the image's), if it is a deck's shape."""
+        c = self.config
         corners = order_clockwise(fit)
-        shape_score = _shape_score(corners, area, c)
+        shape_score = _shape_score(corners, shape_area, c)
         if shape_score is None:
             return None
         centroid = _diagonal_crossing(corners) if c.centroid == "diagonals" else _polygon_centroid(corners)
@@ -517,8 +556,8 @@ class PlatformDetector:
         return Detection(
             centroid_px=(centroid[0] + offset[0], centroid[1] + offset[1]),
             corners_px=_shifted(corners, offset),
-            area_px=area,
-            confidence=shape_score * _area_agreement(area, expected_area_px, c),
+            area_px=mask_area,
+            confidence=shape_score * _area_agreement(shape_area, expected_area_px, c),
             clipped=False,
             method=c.method,
         )
@@ -554,16 +593,36 @@ class PlatformDetector:
 
 def _fit_by_contour(blurred: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
     """Published-code route: outline of the re-thresholded blurred mask, approxPolyDP to 4, sides refined."""
+    outline = _outline(blurred)
+    if outline is None:
+        return None
+    return _quadrilateral_of(outline, outline.reshape(-1, 2), c)
+
+
+def _outline(blurred: np.ndarray) -> np.ndarray | None:
+    """The largest outer contour of the re-thresholded blurred mask (every pixel of it), or None."""
     _, binary = cv2.threshold(blurred, _MASK_ON // 2, _MASK_ON, cv2.THRESH_BINARY)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
-    outline = contours[0] if len(contours) == 1 else max(contours, key=cv2.contourArea)
+    return contours[0] if len(contours) == 1 else max(contours, key=cv2.contourArea)
+
+
+def _quadrilateral_of(outline: np.ndarray, points: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:
+    """approxPolyDP of the outline to 4 vertices, its sides then re-fitted to the outline's points (N x 2)."""
     approx = cv2.approxPolyDP(outline, c.approx_epsilon_frac * cv2.arcLength(outline, True), True)
     if len(approx) != 4:
         return None
     # Contour points are the centres of the outermost mask pixels, half a pixel inside the mask's edge.
-    return _refine_sides(approx.reshape(4, 2), outline.reshape(-1, 2), c, outward_px=0.5)
+    return _refine_sides(approx.reshape(4, 2), points, c, outward_px=0.5)
+
+
+def _distort_points(points, K: np.ndarray, dist: np.ndarray) -> list[tuple[float, float]]:
+    """Undistorted pixels (as cv2.undistortPoints with P=K gives them) back to the camera's own pixels."""
+    uv1 = np.column_stack((np.asarray(points, float), np.ones(len(points))))
+    rays = uv1 @ np.linalg.inv(K).T
+    projected, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)
+    return [(float(u), float(v)) for u, v in projected.reshape(-1, 2)]
 
 
 def _fit_by_hough(blurred: np.ndarray, mask: np.ndarray, c: DetectionConfig) -> list[tuple[float, float]] | None:

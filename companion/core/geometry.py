@@ -50,6 +50,10 @@ class CameraModel:
         f = (self.width / 2.0) / math.tan(self.hfov_rad / 2.0)
         return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
 
+    def lens(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, distortion coefficients) as OpenCV takes them, e.g. for the detector's lens-aware fit."""
+        return self.matrix(), np.array(self.dist, dtype=float)
+
     def rotation_body_cam(self) -> np.ndarray:
         return np.array(self.R_body_cam, dtype=float).reshape(3, 3)
 

@@ -102,7 +102,7 @@ class Pipeline:
     def __init__(self, config: CoreConfig | None = None, state: State = State.LANDED,
                  profile: AutopilotProfile = ARDUPILOT):
         self.config = config = config or CoreConfig()
-        self.colour = PlatformDetector(config.detection)
+        self.colour = PlatformDetector(config.detection, lens=config.camera.lens())
         self.detector = _detector(config, self.colour)
         self.geometry = Geometry(config.camera)
         self.predictor = PlatformPredictor(config.prediction)

@@ -64,6 +64,9 @@ ONE_AT_A_TIME = (
     + [Cell(exposure=e) for e in (0.6, 1.4)]
     + [Cell(white_balance=w) for w in (WARM, COOL)]
     + [Cell(blur_px=8.0), Cell(distorted=True)]
+    # The lens close to the deck, where it bows the sides most (the grid found 0 % there before the detector
+    # fitted them undistorted).
+    + [Cell(distorted=True, height_m=0.8), Cell(distorted=True, height_m=0.8, yaw_rel_deg=0.0)]
     + [Cell(height_m=h) for h in (0.8, 1.5, 7.0, 10.0)]
 )
 
@@ -103,10 +106,13 @@ def camera_configs(cell: Cell) -> tuple[CameraConfig, PlatformConfig, CameraMode
     return camera, platform, model
 
 
-def score(cell: Cell, n: int = 20, seed: int = 0, detection: DetectionConfig | None = None) -> Score:
+def score(cell: Cell, n: int = 20, seed: int = 0, detection: DetectionConfig | None = None,
+          detector: PlatformDetector | None = None) -> Score:
+    """The cell's frames scored; by default with a detector of `detection` given the cell's calibration."""
     camera, platform, model = camera_configs(cell)
     renderer = DownwardCamera(camera, platform, seed)
-    detector = PlatformDetector(detection or DetectionConfig())
+    if detector is None:
+        detector = PlatformDetector(detection or DetectionConfig(), lens=model.lens())
     geometry = Geometry(model)
     rng = np.random.default_rng([seed, int(cell.height_m * 100), int(cell.yaw_rel_deg)])
     K, dist = camera.intrinsics(), np.array(DISTORTION if cell.distorted else (0.0, 0.0, 0.0, 0.0))
