@@ -20,6 +20,16 @@ boundary points between its two corners (contour points, or Canny edge pixels)
 and intersect adjacent sides, which gives sub-pixel corners even though the
 blur rounds the corners off.
 
+A lens that is not a pinhole (a wide-angle camera's barrel distortion) bows
+the deck's straight sides, most near the image's borders, where a deck close
+below reaches. Given the camera's calibration (``lens``), the contour route
+undistorts the outline's points first, fits and checks the quadrilateral (and
+its area, which the caller expects of a pinhole camera) in the undistorted
+image, and gives the corners and the centre back in the camera's own pixels.
+Measured (sitl_mock's renderer, k1 -0.2, `python -m
+sitl_mock.lab.detection_matrix --grid`): fitted in the image as it is, a 1 m
+deck at 0.8 m was found in none of the frames, in every one of its 432 cells.
+
 Centroid: the paper's first-order moment of area of the polygon
 (``centroid="moments"``) is the centre of the *image* of the square, which
 under perspective is not the image of the square's centre. Perspective maps
