@@ -33,3 +33,21 @@ def test_the_pipeline_gives_its_detector_the_camera_s_calibration():
     pipeline = Pipeline(dataclasses.replace(CoreConfig(), camera=model))
     s = score(cell, n=5, detector=pipeline.colour)
     assert s.rate == 1.0 and s.p95_px <= MAX_P95_PX
+
+
+def test_lockstep_flights_through_a_barrel_lens_land_every_time(tmp_path):
+    # Three life-long cycles of the paper's circle with the renderer's barrel lens and the companion told its
+    # calibration (seeded: the same every run). Before the detector fitted the deck's sides undistorted, the
+    # second attempt re-localized (the deck lost below about 1.1 m); ten cycles: 9/10 then, 10/10 now.
+    from sitl_mock.lab.campaign import CampaignSettings, campaign_jobs, run_job
+    from sitl_mock.lab.detection_matrix import DISTORTION
+    from sitl_mock.lab.scenarios import campaign_base
+
+    config = tmp_path / "lens.yaml"
+    config.write_text(f"extends: default\ncamera:\n  dist: {list(DISTORTION)}\n")
+    base = campaign_base(None)
+    base = dataclasses.replace(base, camera=dataclasses.replace(base.camera, distortion=DISTORTION))
+    (job,) = campaign_jobs(CampaignSettings(scenario="lifelong", cycles=3, seed=1, controller=str(config)), base)
+    result = run_job(job)
+    assert [a.success for a in result.attempts] == [True] * 3, [a.outcome for a in result.attempts]
+    assert max(result.touchdown_errors_m) < 0.15
