@@ -6,7 +6,7 @@ hands the typed object to the core, which never reads files.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from companion.config_loader import ConfigError, build, find_yaml, read_yaml
@@ -31,9 +31,33 @@ def load_config(name_or_path: str) -> CompanionConfig:
     """A configuration by YAML path, or by name of a file in config/ (default, paper, sim).
 
     A file may start from another with `extends: NAME_OR_PATH`: its keys then override the other's,
-    section by section."""
+    section by section. `camera.calibration: FILE` (what `companion calibrate` writes; relative to the
+    loaded YAML's folder) replaces the camera's size, field of view, K and distortion with the file's."""
     path = _find(name_or_path)
-    return config_from_dict(_read_with_bases(path, ()), str(path))
+    data = _read_with_bases(path, ())
+    calibration = _pop_calibration(data, path)
+    config = config_from_dict(data, str(path))
+    if calibration is None:
+        return config
+    from companion.calibration import load_calibration
+    return replace(config, camera=load_calibration(calibration, config.camera))
+
+
+def _pop_calibration(data: dict, path: Path) -> Path | None:
+    camera = data.get("camera")
+    if not isinstance(camera, dict) or "calibration" not in camera:
+        return None
+    camera = dict(camera)
+    value = camera.pop("calibration")
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{path}.camera.calibration: {value!r} is not a file name")
+    given = sorted({"K", "dist"} & camera.keys())
+    if given:
+        raise ConfigError(f"{path}.camera: calibration and {', '.join(given)} both given; the calibration file "
+                          "holds them")
+    data["camera"] = camera
+    file = Path(value).expanduser()
+    return file if file.is_absolute() else path.parent / file
 
 
 def _find(name_or_path: str) -> Path:

@@ -313,3 +313,30 @@ def test_load_calibration_names_what_is_wrong_with_a_file(tmp_path):
     broken.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n")
     with pytest.raises(ConfigError, match="camera_matrix is missing"):
         load_calibration(broken)
+
+
+def test_a_config_names_its_camera_calibration_file_and_the_detector_gets_the_lens(tmp_path):
+    from companion.config import load_config
+    from companion.config_loader import ConfigError
+    from companion.core.pipeline import Pipeline
+
+    K = np.array([[420.0, 0.0, 322.0], [0.0, 421.0, 238.0], [0.0, 0.0, 1.0]])
+    dist = np.array([[-0.2, 0.05, 0.001, 0.0, 0.0]])
+    fs = cv2.FileStorage(str(tmp_path / "calib.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_matrix", K)
+    fs.write("distortion_coefficients", dist)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.release()
+    (tmp_path / "drone.yaml").write_text("extends: default\ncamera:\n  calibration: calib.yaml\n")
+    config = load_config(str(tmp_path / "drone.yaml"))
+    assert np.allclose(config.camera.matrix(), K) and config.camera.dist == pytest.approx(tuple(dist.ravel()))
+    assert config.camera.mount_body_m == load_config("default").camera.mount_body_m     # the rest kept
+    lens_K, lens_dist = Pipeline(config).colour._lens
+    assert np.allclose(lens_K, K) and np.allclose(lens_dist, dist.ravel())
+    (tmp_path / "both.yaml").write_text("extends: default\ncamera:\n  calibration: calib.yaml\n  dist: [0.1]\n")
+    with pytest.raises(ConfigError, match="calibration and dist both given"):
+        load_config(str(tmp_path / "both.yaml"))
+    (tmp_path / "missing.yaml").write_text("camera:\n  calibration: nowhere.yaml\n")
+    with pytest.raises(ConfigError, match="no such calibration file"):
+        load_config(str(tmp_path / "missing.yaml"))
