@@ -539,11 +539,12 @@ class PlatformDetector:
             return None
         points = outline.reshape(-1, 1, 2).astype(np.float64) + offset
         straight = cv2.undistortPoints(points, K, dist, P=K).reshape(-1, 2)
-        straight_area = cv2.contourArea(straight.astype(np.float32))
+        outline_f32 = straight.astype(np.float32)         # what contourArea and approxPolyDP take
+        straight_area = cv2.contourArea(outline_f32)
         if expected_area_px is not None and not (
                 1.0 / c.area_tolerance <= straight_area / expected_area_px <= c.area_tolerance):
             return None
-        fit = _quadrilateral_of(straight.astype(np.float32), straight, c)
+        fit = _quadrilateral_of(outline_f32, straight, c)
         if fit is None:
             return None
         found = self._quadrilateral(fit, straight_area, area, (0.0, 0.0), expected_area_px)
