@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sitl_mock.sim.autopilot import (
-    Arm, Autopilot, AutopilotConfig, Disarm, Frame, Land, LandedState, MavResult, Mode,
+    Arm, AttitudeTarget, Autopilot, AutopilotConfig, Disarm, Frame, Land, LandedState, MavResult, Mode,
     PositionTarget, SetMode, Takeoff,
 )
 from sitl_mock.sim.faults import EkfFaults, Faults
@@ -323,6 +323,51 @@ def test_the_ekf_check_is_off_with_fs_ekf_thresh_zero():
     ap = airborne(Autopilot(world, AutopilotConfig(fs_ekf_thresh=0.0)))
     run(ap, 3.0, vel(0.0))
     assert ap.mode == Mode.GUIDED and not ap.failsafes
+
+
+def fly_attitude(ap: Autopilot, seconds: float, target: AttitudeTarget | None, rate_hz: float = 10.0) -> None:
+    every = max(1, int(round(1 / (rate_hz * DT))))
+    for i in range(int(round(seconds / DT))):
+        if target is not None and i % every == 0:
+            ap.set_attitude_target(target)
+        ap.step(DT)
+
+
+def test_guided_nogps_flies_attitude_targets_with_the_thrust_as_a_climb_rate():
+    ap = airborne(make())
+    assert ap.command(SetMode(Mode.GUIDED_NOGPS)) == MavResult.ACCEPTED
+    yaw = ap.yaw_est()
+    v0, z0 = ap.world.truth.v_world.copy(), ap.world.truth.p_world[2]
+    # Nose down 5 degrees, thrust 0.3: forward (the yaw's direction) and down at 0.4 x WPNAV_SPEED_DN = 0.6 m/s.
+    fly_attitude(ap, 2.0, AttitudeTarget(0.0, math.radians(-5.0), yaw, 0.3))
+    s = ap.world.truth
+    forward = (s.v_world[0] - v0[0]) * math.cos(yaw) + (s.v_world[1] - v0[1]) * math.sin(yaw)
+    assert forward > 1.0                                 # g tan 5 degrees is 0.86 m/s^2, less the drag
+    assert s.v_world[2] == pytest.approx(0.6, abs=0.05)
+    assert s.pitch == pytest.approx(math.radians(-5.0), abs=math.radians(0.5))
+    assert s.p_world[2] > z0 + 0.7
+    ap.set_position_target(vel(0.0))                     # GUIDED_NOGPS flies no velocity
+    assert ap.ignored_setpoints == 1
+
+
+def test_guided_nogps_is_not_taken_over_by_the_ekf_failsafe_and_its_targets_time_out_level():
+    ap = airborne(with_faults(Faults(ekf=EkfFaults(unhealthy=(8.0, 30.0)))))
+    ap.command(SetMode(Mode.GUIDED_NOGPS))
+    fly_attitude(ap, 12.0 - ap.t, AttitudeTarget(math.radians(3.0), 0.0, ap.yaw_est(), 0.5))
+    assert ap.ekf_failsafe and ap.mode == Mode.GUIDED_NOGPS and not ap.failsafes   # requires_GPS() is false
+    assert ap.world.truth.roll == pytest.approx(math.radians(3.0), abs=math.radians(0.3))
+    fly_attitude(ap, 3.5, None)                          # no target for GUID_TIMEOUT: levelled
+    assert ap.failsafes == [(pytest.approx(12.0 + 3.0, abs=0.1), "GUID_TIMEOUT: levelled")]
+    assert abs(ap.world.truth.roll) < math.radians(0.3)
+
+
+def test_an_attitude_descent_onto_the_deck_lands_and_auto_disarms_in_guided_nogps():
+    ap = airborne(make())
+    ap.command(SetMode(Mode.GUIDED_NOGPS))
+    fly_attitude(ap, 9.0, AttitudeTarget(0.0, 0.0, ap.yaw_est(), 0.2))   # 0.9 m/s down from 4 m
+    assert ap.world.contact is not None and ap.land_complete and ap.landed_state == LandedState.ON_GROUND
+    fly_attitude(ap, ap.config.disarm_delay_s + 0.5, AttitudeTarget(0.0, 0.0, ap.yaw_est(), 0.2))
+    assert not ap.armed
 
 
 def test_guid_timeout_is_recorded_once_per_lapse():

@@ -19,7 +19,11 @@ Failsafes of its own, as ArduCopter's source has them:
   position control: the vehicle drifts with the wind as it descends. The failsafe clears when the count
   is back at 0; the mode stays LAND until someone changes it.
 - GUID_TIMEOUT (3 s; mode_guided.cpp): a velocity target older than that is zeroed: the vehicle stops and
-  holds where it is.
+  holds where it is; an attitude target older than that is levelled, with no climb.
+Attitude targets (SET_ATTITUDE_TARGET, GCS_MAVLink_Copter.cpp; mode_guided.cpp's angle_control_run): taken in
+GUIDED and GUIDED_NOGPS, a lean and heading with the thrust read as a climb rate (0.5 none, 1 WPNAV_SPEED_UP,
+0 WPNAV_SPEED_DN down). GUIDED_NOGPS flies only them (from level, no climb, as it is entered) and needs no
+position, so the EKF failsafe takes no action in it.
 Each is recorded in `failsafes` as (time, name) when it acts, so a campaign can tell who acted.
 """
 from __future__ import annotations
@@ -40,7 +44,7 @@ from sitl_mock.sim.world import World
 # companion's link takes them from there too: one definition on both sides of the wire).
 _MODE_NUMBERS = {name: number for number, name in mavutil.mode_mapping_acm.items()}
 Mode = IntEnum("Mode", {name: _MODE_NUMBERS[name] for name in ("STABILIZE", "GUIDED", "LOITER", "RTL", "LAND",
-                                                               "BRAKE")})
+                                                               "BRAKE", "GUIDED_NOGPS")})
 
 
 class MavResult(IntEnum):
@@ -127,6 +131,18 @@ class PositionTarget:
 
 
 @dataclass(frozen=True)
+class AttitudeTarget:
+    """The fields of SET_ATTITUDE_TARGET the model uses: the attitude as Euler angles (rad) and the thrust (0..1,
+    read as a climb rate). The server turns an ill-defined message (thrust or some body rates ignored, a
+    quaternion not of unit length) into `None`: ArduCopter then starts its angle control again (level, no climb)."""
+
+    roll: float
+    pitch: float
+    yaw: float
+    thrust: float
+
+
+@dataclass(frozen=True)
 class AutopilotConfig:
     """ArduCopter parameters the model honours (defaults: ArduCopter's, and the issue's observations)."""
 
@@ -136,10 +152,11 @@ class AutopilotConfig:
                                          # TKOFF_SLEW_TIME ramp): 0.08 m up after 1.76 s, 0.24 m after 2.06 s
     guided_timeout_s: float = 3.0        # GUID_TIMEOUT
     land_speed_mps: float = 0.5          # LAND_SPEED
-    land_speed_high_mps: float = 1.5     # WPNAV_SPEED_DN, above LAND_ALT_LOW
+    land_speed_high_mps: float = 1.5     # WPNAV_SPEED_DN, above LAND_ALT_LOW (an attitude target's thrust 0
+                                         # descends at it)
     land_alt_low_m: float = 10.0         # LAND_ALT_LOW
     rtl_alt_m: float = 15.0              # RTL_ALT
-    rtl_climb_mps: float = 2.5           # WPNAV_SPEED_UP
+    rtl_climb_mps: float = 2.5           # WPNAV_SPEED_UP (an attitude target's thrust 1 climbs at it)
     wp_speed_mps: float = 5.0            # WPNAV_SPEED (the airframe limits it further)
     disarm_delay_s: float = 10.0         # DISARM_DELAY
     land_detect_s: float = 1.75          # contact to ON_GROUND: ArduCopter SITL, 3 of 3 landings (config/ardupilot/README.md)
@@ -153,18 +170,21 @@ class AutopilotConfig:
 EKF_CHECK_PERIOD_S = 0.1                 # ekf_check runs at 10 Hz
 EKF_CHECK_ITERATIONS_MAX = 10            # ... and 10 bad checks in a row (1 s) trigger the failsafe
 POSITION_MODES = (Mode.GUIDED, Mode.LOITER, Mode.BRAKE, Mode.RTL)   # flightmode->requires_GPS()
+GUIDED_MODES = (Mode.GUIDED, Mode.GUIDED_NOGPS)                      # flightmode->in_guided_mode()
 
 
 @dataclass
 class _Guided:
     """What GUIDED is doing: a position target, a velocity target, or a takeoff."""
 
-    kind: str = "pos"                     # "pos", "vel", "posvel", "takeoff"
+    kind: str = "pos"                     # "pos", "vel", "posvel", "takeoff", "angle"
     p_target: np.ndarray | None = None    # local NED
     v_target: np.ndarray | None = None    # local NED
     a_target: np.ndarray | None = None    # local NED; position+velocity targets only (posvelaccel)
     yaw_target: float | None = None
     yaw_rate: float = 0.0
+    tilt: tuple[float, float] = (0.0, 0.0)   # angle: roll, pitch (rad)
+    climb_mps: float = 0.0                # angle: up
     stamp: float = 0.0                    # when the last setpoint arrived
     takeoff_start: float = 0.0
 
@@ -277,6 +297,8 @@ class Autopilot:
         p = self.p_est()
         if mode == Mode.GUIDED and self.mode != Mode.GUIDED:
             self._guided = _Guided(p_target=p, stamp=self.t)
+        if mode == Mode.GUIDED_NOGPS and self.mode != Mode.GUIDED_NOGPS:
+            self._guided = self._level()                  # angle_control_start
         if mode in (Mode.LOITER, Mode.BRAKE, Mode.LAND):
             self._hold_p = p.copy()
         self._land_no_position = mode == Mode.LAND and not self.world.sensors.ekf.position_ok
@@ -317,6 +339,27 @@ class Autopilot:
             # from position+velocity are modelled: the companion's velocity stream never changes submode.)
             self.world.vehicle.restart_controller()
         self._guided = g
+
+    def set_attitude_target(self, target: AttitudeTarget | None) -> None:
+        """SET_ATTITUDE_TARGET: honoured in GUIDED and GUIDED_NOGPS (armed), silently ignored otherwise. None (an
+        ill-defined message): GUIDED holds where it is, GUIDED_NOGPS levels with no climb (mode_guided.init)."""
+        if self.mode not in GUIDED_MODES or not self.armed:
+            self.ignored_setpoints += 1
+            return
+        self.last_setpoint_t = self.t
+        if target is None:
+            self._guided = self._level() if self.mode == Mode.GUIDED_NOGPS else _Guided(p_target=self.p_est(),
+                                                                                      stamp=self.t)
+            return
+        c = self.config
+        thrust = min(max(target.thrust, 0.0), 1.0)
+        speed = c.rtl_climb_mps if thrust > 0.5 else c.land_speed_high_mps
+        self._guided = _Guided(kind="angle", tilt=(target.roll, target.pitch), climb_mps=(thrust - 0.5) * 2.0 * speed,
+                               yaw_target=wrap_pi(target.yaw), stamp=self.t)
+
+    def _level(self) -> _Guided:
+        """Angle control from its start: level, the present heading, no climb."""
+        return _Guided(kind="angle", yaw_target=self.yaw_est(), stamp=self.t)
 
     def _parse_target(self, target: PositionTarget) -> _Guided:
         """A setpoint as what the controller flies, in local NED; a frame it cannot use is a stop (ArduCopter
@@ -417,15 +460,17 @@ class Autopilot:
         """What resets ArduCopter's land detector count in GUIDED on a surface (land_detector.cpp): a lean target
         above 15 degrees (LAND_CHECK_LARGE_ANGLE_CD), or no descent demanded (the throttle mix then stays high).
         LAND and RTL soften their horizontal target once the vehicle may be landed, so the lean stays small there."""
-        if self.mode != Mode.GUIDED or self._guided.kind == "takeoff":
+        if self.mode not in GUIDED_MODES or self._guided.kind == "takeoff":
             return False
         return self.world.vehicle.lean_target_rad > LAND_CHECK_LARGE_ANGLE_RAD or cmd.v_world_sp[2] <= 0.0
 
     def _control(self, dt: float) -> VehicleCommand:
         if not self.armed:
             return VehicleCommand()
-        p_sp = None
-        if self.mode == Mode.GUIDED:
+        p_sp = tilt = None
+        if self.mode in GUIDED_MODES and self._guided.kind == "angle":
+            v, yaw_rate, tilt = self._angle_control()
+        elif self.mode == Mode.GUIDED:
             v, yaw_rate, p_sp = self._guided_control(dt)
         elif self.mode in (Mode.LOITER, Mode.BRAKE):
             v, yaw_rate = self._hold(self._hold_p), 0.0
@@ -439,7 +484,7 @@ class Autopilot:
         if self.land_complete and not taking_off:
             # Landed: motors at ground idle. Only a takeoff lifts the vehicle.
             return VehicleCommand(motors_on=True, ground_idle=True)
-        return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off, p_world_sp=p_sp)
+        return VehicleCommand(tuple(v), yaw_rate, motors_on=True, takeoff=taking_off, tilt_sp=tilt, p_world_sp=p_sp)
 
     def _hold(self, p_target: np.ndarray, v_ff: np.ndarray | None = None, max_xy: float | None = None) -> np.ndarray:
         c = self.config
@@ -507,6 +552,19 @@ class Autopilot:
         if g.yaw_target is not None:
             yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
         return v, yaw_rate, p_sp
+
+    def _angle_control(self) -> tuple[np.ndarray, float, tuple[float, float]]:
+        """GUIDED's angle control (angle_control_run): the climb rate, a yaw rate towards the heading, the lean;
+        an attitude target older than GUID_TIMEOUT is levelled with no climb."""
+        c, g = self.config, self._guided
+        timed_out = self.t - g.stamp > c.guided_timeout_s
+        if timed_out and not self._guided_timed_out:
+            self.failsafes.append((self.t, "GUID_TIMEOUT: levelled"))
+        self._guided_timed_out = timed_out
+        if timed_out:
+            return np.zeros(3), 0.0, (0.0, 0.0)
+        yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
+        return np.array([0.0, 0.0, -g.climb_mps]), yaw_rate, g.tilt
 
     def _height_above_surface(self) -> float:
         r = self.world.sensors.range

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl_mock.sim.frames import world_to_level_xy, wrap_pi
+from sitl_mock.sim.frames import level_to_world_xy, world_to_level_xy, wrap_pi
 
 GRAVITY_MPS2 = 9.80665
 MODELS = ("arducopter", "first_order")
@@ -141,6 +141,8 @@ class VehicleCommand:
     ground_idle: bool = False      # landed: the autopilot holds its controller reset (make_safe_ground_handling)
     takeoff: bool = False          # a GUIDED takeoff's shaping (takeoff.cpp), as measured on the real SITL: the
                                    # horizontal stop at the lean angle's acceleration, the climb at PILOT_ACCEL_Z
+    tilt_sp: tuple[float, float] | None = None   # GUIDED's angle control: roll, pitch of the level frame (rad);
+                                   # no horizontal velocity control then (v_world_sp's north and east unused)
     p_world_sp: tuple[float, float, float, float] | None = None   # GUIDED position+velocity: the horizontal
                                    # position target (true frame) the desired position is shaped towards and its
                                    # acceleration (north, east, a_north, a_east); v_world_sp its velocity
@@ -210,6 +212,15 @@ def _limit_corner(vn: float, ve: float, an: float, ae: float, accel_max: float) 
     return cn + along * un, ce + along * ue
 
 
+def _tilt_to_world_accel(tilt: tuple[float, float], yaw: float) -> tuple[float, float]:
+    """The horizontal acceleration (north, east) a roll and pitch of the level frame give, the inverse of the
+    tilt `Multicopter.step` takes for an acceleration."""
+    roll, pitch = tilt
+    a_fwd = -GRAVITY_MPS2 * math.tan(pitch)
+    a_right = GRAVITY_MPS2 * math.tan(roll) / math.cos(pitch)
+    return level_to_world_xy(a_fwd, a_right, yaw)
+
+
 def _lowpass_alpha(dt: float, cutoff_hz: float) -> float:
     rc = 1.0 / (2.0 * math.pi * cutoff_hz)
     return dt / (dt + rc)
@@ -255,11 +266,27 @@ class _ArduCopterControl:
         self.vz_des, self.az_des = v[2], 0.0
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None
-             ) -> tuple[np.ndarray, tuple]:
+             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None,
+             tilt_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
         """The world acceleration and the horizontal thrust that tilts the body. With a position target
         (GUIDED position+velocity, input_pos_vel_accel_NE_m) the desired position is shaped towards it; without
-        one (velocity only) it is the integral of the shaped velocity, whatever the vehicle does."""
+        one (velocity only) it is the integral of the shaped velocity, whatever the vehicle does. With a tilt
+        (GUIDED's angle control: roll, pitch of the level frame) no horizontal controller runs: the lean is the
+        attitude target's, and the horizontal shaping starts again from the present motion when it is back."""
+        if tilt_sp is None:
+            demand = self._velocity_control(dt, v_sp, s, takeoff, p_sp)
+        else:
+            vz_des, az_des = self.vz_des, self.az_des      # the climb's shaping goes on
+            self._shape_from(s)
+            self.vz_des, self.az_des = vz_des, az_des
+            self.integ, self.first, self.taking_off = [0.0, 0.0], True, False
+            demand = _limit_length(*_tilt_to_world_accel(tilt_sp, s.yaw), self.lean_accel_max)
+            self.accel_target = demand
+        return self._attitude_and_climb(dt, demand, v_sp, s, wind_world, takeoff)
+
+    def _velocity_control(self, dt: float, v_sp: np.ndarray, s: VehicleState, takeoff: bool,
+                          p_sp: tuple[float, float, float, float] | None) -> tuple[float, float]:
+        """The horizontal acceleration demand of the velocity (and position) controller, lean-limited."""
         c = self.c
         if self.taking_off and not takeoff:
             # The takeoff handed over (a setpoint, its end): ArduCopter starts the new submode's shaping from the
@@ -319,6 +346,14 @@ class _ArduCopterControl:
         lim_n, lim_e = _limit_corner(vd[0], vd[1], dem_n, dem_e, self.lean_accel_max)
         self.limited = (dem_n, dem_e) if (lim_n, lim_e) != (dem_n, dem_e) else (0.0, 0.0)
         self.accel_target = (lim_n, lim_e)
+        return lim_n, lim_e
+
+    def _attitude_and_climb(self, dt: float, demand: tuple[float, float], v_sp: np.ndarray, s: VehicleState,
+                            wind_world: np.ndarray, takeoff: bool) -> tuple[np.ndarray, tuple]:
+        """The attitude after the lean demand (target with ATC_INPUT_TC, body behind it), the climb rate shaped
+        and lagged, and the world acceleration they give against the drag."""
+        c = self.c
+        lim_n, lim_e = demand
         k = min(1.0, dt / c.ATC_INPUT_TC)
         self.att_target[0] += (lim_n - self.att_target[0]) * k
         self.att_target[1] += (lim_e - self.att_target[1]) * k
@@ -333,6 +368,7 @@ class _ArduCopterControl:
         self.az_des += max(-jz * dt, min(jz * dt, az_t - self.az_des))
         az = (self.vz_des - s.v_world[2]) / max(c.climb_tau_s, dt)     # a lag shorter than dt: reached in one step
 
+        vn, ve = float(s.v_world[0]), float(s.v_world[1])
         a = np.array([self.thrust[0] + c.drag_per_s * (wind_world[0] - vn),
                       self.thrust[1] + c.drag_per_s * (wind_world[1] - ve), az])
         return a, (self.thrust[0], self.thrust[1])
@@ -351,9 +387,16 @@ class _FirstOrderControl:
         pass                                   # nor a submode to initialise
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
-             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None
-             ) -> tuple[np.ndarray, tuple]:
+             takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None,
+             tilt_sp: tuple[float, float] | None = None) -> tuple[np.ndarray, tuple]:
         c = self.c
+        if tilt_sp is not None:
+            # The lean as asked (up to the tilt limit) against the drag; the body's tilt lags it (Multicopter).
+            an, ae = _limit_length(*_tilt_to_world_accel(tilt_sp, s.yaw), GRAVITY_MPS2 * math.tan(c.tilt_max_rad))
+            a = np.array([an + c.drag_per_s * (wind_world[0] - s.v_world[0]),
+                          ae + c.drag_per_s * (wind_world[1] - s.v_world[1]),
+                          (v_sp[2] - s.v_world[2]) / c.vertical_tau_s])
+            return a, (an, ae)
         a = np.zeros(3)
         a[:2] = (c.gain * v_sp[:2] - s.v_world[:2]) / c.tau_s
         a[2] = (v_sp[2] - s.v_world[2]) / c.vertical_tau_s
@@ -408,7 +451,7 @@ class Multicopter:
             self._control.reset(self.state)
             self.lean_target_rad = 0.0
             return np.array([0.0, 0.0, GRAVITY_MPS2]), (0.0, 0.0)   # unpowered: falls
-        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world, cmd.takeoff, cmd.p_world_sp)
+        a, thrust_xy = self._control.step(dt, v_sp, self.state, wind_world, cmd.takeoff, cmd.p_world_sp, cmd.tilt_sp)
         self.lean_target_rad = math.atan2(math.hypot(thrust_xy[0], thrust_xy[1]), GRAVITY_MPS2)
         return a, thrust_xy
 

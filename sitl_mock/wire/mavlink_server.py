@@ -43,6 +43,7 @@ from companion.mavlink.signing import SIGNING_EPOCH_UNIX_S, UNITS_PER_S, signatu
 from sitl_mock.sim.autopilot import (
     FORCE_MAGIC,
     Arm,
+    AttitudeTarget,
     Autopilot,
     Disarm,
     Land,
@@ -363,6 +364,7 @@ class MavlinkServer:
             "COMMAND_INT": self._on_command_int,
             "SET_MODE": self._on_set_mode,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
         }
@@ -693,6 +695,22 @@ class MavlinkServer:
             return
         self.autopilot.set_position_target(target)
 
+    def _on_attitude_target(self, client: _Client, msg) -> None:
+        """As handle_message_set_attitude_target: the thrust must be given, the body rates all or none; an ill-defined
+        message restarts the angle control (None). Rate control (the attitude ignored) is not modelled: levelled."""
+        if not all(math.isfinite(v) for v in (*msg.q, msg.thrust, msg.body_roll_rate, msg.body_pitch_rate,
+                                               msg.body_yaw_rate)):
+            self.counters.bad_values += 1
+            return
+        rates = msg.type_mask & _ATTITUDE_RATES_IGNORE
+        unit = abs(math.fsum(q * q for q in msg.q) - 1.0) <= 2e-3
+        if msg.type_mask & (mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+                            | mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE) or rates not in (0, _ATTITUDE_RATES_IGNORE) \
+                or not unit:
+            self.autopilot.set_attitude_target(None)
+            return
+        self.autopilot.set_attitude_target(AttitudeTarget(*_quaternion_to_euler(msg.q), msg.thrust))
+
     def _on_request_data_stream(self, client: _Client, msg) -> None:
         if msg.start_stop not in (0, 1):
             return                        # ArduPilot ignores other values
@@ -879,6 +897,20 @@ class MavlinkServer:
     def _autopilot_version(self, client: _Client, fresh_only: bool):
         return self._mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0,
                                                   [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+
+
+_ATTITUDE_RATES_IGNORE = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                          | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                          | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+
+def _quaternion_to_euler(q) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad, ZYX) of a unit quaternion (w, x, y, z), as SET_ATTITUDE_TARGET carries it."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
 
 
 def _used_fields_finite(target: PositionTarget) -> bool:
