@@ -375,12 +375,15 @@ class Service:
             self._say(text.severity.value, text.text)
         for request in decision.requests:
             self._perform(link, request)
-        if decision.setpoint is not None:
+        if decision.setpoint is not None or decision.attitude is not None:
             if not self._streaming:
                 s = self.config.service.link
                 link.stream_setpoints(s.setpoint_rate_hz, s.setpoint_hold_s)
                 self._streaming = True
-            link.send_velocity_level(*decision.setpoint, anchor=decision.anchor)
+            if decision.attitude is not None:
+                link.send_attitude(decision.attitude)
+            else:
+                link.send_velocity_level(*decision.setpoint, anchor=decision.anchor)
             if frame is not None:
                 self.stats.capture_to_setpoint_s.append(link.autopilot_time() - frame.t)
                 if frame.arrived_mono is not None:

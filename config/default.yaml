@@ -84,6 +84,10 @@ mission:                        # section 3.1
   touchdown_range_m: 0.15         # the rangefinder's height above the skids (0 here) plus a margin
   gps_loss_descent_mps: 1.0       # (ours) the GPS lost in the air: land at once, at 1 m/s or faster above 0.7 m; the
                                   # EKF dead-reckons about 7 s before its failsafe lands where it is (real SITL: 8.2 s)
+  ekf_loss_attitude_landing: true # (ours) the EKF lost in the air (no horizontal position, or variances at the failsafe's
+                                  # 0.8): land at once on attitude targets from the camera in GUIDED_NOGPS, where
+                                  # ArduCopter's EKF failsafe takes no action; else its LAND, 1 s later, comes down
+                                  # without a position 6 m off the deck (docs/faults.md)
   touchdown_hold_position: true   # (ours) riding the deck, each setpoint also holds the vehicle where it is
                                   # (ArduCopter: BODY_NED position offset 0): with velocity only, GUIDED's position
                                   # target ran ahead of the carried vehicle on a turning or accelerating deck and the

@@ -12,7 +12,7 @@ from companion.config import load_config
 from companion.core.cycle_mission import CycleConfig
 from companion.mavlink.link import EkfStatus, GpsStatus
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from sitl_mock.lab.faults_table import Trial, run_trial
+from sitl_mock.lab.faults_table import CONFIG, Trial, run_trial
 from sitl_mock.lab.harness import LockstepFlight
 from sitl_mock.sim.faults import (BatteryFaults, CameraFaultModel, CameraFaults, EkfFaults, Faults, LinkFaultModel,
                                   LinkFaults, RangefinderFaults, SensorFaultModel, WindFaults)
@@ -270,9 +270,24 @@ def test_lockstep_a_10_m_gps_glitch_during_the_landing_still_lands_on_the_deck()
 
 
 def test_lockstep_the_faults_table_tells_the_autopilots_failsafe_from_the_companion():
-    result = run_trial(Trial("EKF unhealthy", "severe", "tracking", seed=1))
+    # Without the attitude landing, ArduCopter's EKF failsafe takes the vehicle out of GUIDED and lands it without
+    # a position, off the deck: the table says who acted and that it was not safe.
+    config = load_config(CONFIG)
+    config = dataclasses.replace(config, mission=dataclasses.replace(config.mission, ekf_loss_attitude_landing=False))
+    result = run_trial(Trial("EKF unhealthy", "severe", "tracking", seed=1), config=config)
     assert result.acted == "EKF failsafe: LAND"
     assert "let go (mode changed)" in result.companion
+    assert not result.safe and "on the ground" in result.why_unsafe
+
+
+@pytest.mark.parametrize("state", ["tracking", "final descent"])
+def test_lockstep_an_ekf_lost_in_the_air_lands_on_the_deck_on_attitude_targets_before_the_ekf_failsafe(state):
+    # 5 s with the EKF's horizontal position lost (variance 1.5, its error growing 0.5 m/s): the companion switches
+    # to GUIDED_NOGPS, where the failsafe takes no action, and lands by the camera alone.
+    result = run_trial(Trial("EKF unhealthy", "severe", state, seed=2))
+    assert result.safe and result.outcome.startswith("on the deck") and result.acted == "companion"
+    assert "on attitude targets" in result.companion
+    assert float(result.outcome.split(", ")[1].split(" m")[0]) < 0.3      # well inside the 1 m deck
 
 
 # -- over the wire ----------------------------------------------------------------------------------

@@ -406,6 +406,10 @@ def test_request_streams_brings_attitude_local_position_and_rangefinder(mock):
     (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_VERT_ABS, 0.1, False),   # no position
     (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_VERT_ABS, 1.2,
      False),                                                                                     # failsafe variance
+    (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_VERT_ABS, 0.85,
+     False),                                                                                     # FS_EKF_THRESH 0.8
+    (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_VERT_ABS, 0.75,
+     True),
     (0x3FF | mavlink.EKF_UNINITIALIZED, 0.1, False),
 ])
 def test_ekf_health_needs_position_flags_and_variances_below_the_failsafe(flags, variance, healthy):

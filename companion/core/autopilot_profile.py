@@ -92,6 +92,8 @@ class AutopilotProfile:
     anchors_position: bool = False             # a setpoint can hold the vehicle where it is as it arrives: position
                                                # offset 0 in the body frame (ArduCopter's BODY_NED: the offset from
                                                # the vehicle's position), with the velocity
+    attitude_mode: str | None = None           # a mode flown on attitude targets that needs no position (and so
+                                               # no EKF failsafe acts in it); None: none is used
 
     # -- modes -----------------------------------------------------------------------------------------
     def mode_name(self, custom_mode: int) -> str:
@@ -152,6 +154,7 @@ class ArduPilotProfile(AutopilotProfile):
     autopilot_id: int = MAV_AUTOPILOT_ARDUPILOTMEGA
     control_mode: str = "GUIDED"
     anchors_position: bool = True
+    attitude_mode: str | None = "GUIDED_NOGPS"
 
     def mode_name(self, custom_mode: int) -> str:
         for name, number in ARDUCOPTER_MODES.items():

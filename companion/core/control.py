@@ -61,8 +61,28 @@ class ControlConfig:
     # SITL, ship at 4 m/s: 0.30 m measured 0.20 m above the deck, 0.04 m true, and the climb took it off).
     descent_backoff_mps: float = 0.0
     descent_backoff_above_m: float = 0.4
+    # Flying on attitude targets (mission.ekf_loss_attitude_landing: the EKF lost in the air): no velocity loop
+    # under the command, so a PID of its own turns the deck's position and velocity relative to the UAV (level
+    # frame, from the camera alone) into a lean: acceleration = kp e + kd de/dt + ki integral(e), at most
+    # attitude_tilt_max_rad of lean. The climb goes out as ArduCopter's GUIDED_NOGPS reads the thrust: 0.5 none,
+    # 1 at WPNAV_SPEED_UP, 0 down at WPNAV_SPEED_DN (set these two to the autopilot's).
+    attitude_kp_per_s2: float = 1.44          # natural frequency 1.2 rad/s ...
+    attitude_kd_per_s: float = 1.92           # ... damping 0.8
+    attitude_ki_per_s3: float = 0.3           # the drag of flying the deck's speed, the wind
+    attitude_i_max_mps2: float = 1.0
+    attitude_tilt_max_rad: float = math.radians(12.0)
+    attitude_speed_up_mps: float = 2.5        # WPNAV_SPEED_UP (ArduCopter's default, cm/s / 100)
+    attitude_speed_down_mps: float = 1.5      # WPNAV_SPEED_DN
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.attitude_tilt_max_rad < math.pi / 4:
+            raise ValueError(f"control.attitude_tilt_max_rad: must be in (0, pi/4), got {self.attitude_tilt_max_rad!r}")
+        for name in ("attitude_speed_up_mps", "attitude_speed_down_mps"):
+            if not 0.0 < getattr(self, name) < math.inf:
+                raise ValueError(f"control.{name}: must be a positive speed, got {getattr(self, name)!r}")
+        for name in ("attitude_kp_per_s2", "attitude_kd_per_s", "attitude_ki_per_s3", "attitude_i_max_mps2"):
+            if not 0.0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"control.{name}: must be 0 or more, got {getattr(self, name)!r}")
         if not 0.0 <= self.descent_backoff_mps < math.inf:
             raise ValueError(f"control.descent_backoff_mps: must be a rate >= 0 (0: hold), "
                              f"got {self.descent_backoff_mps!r}")
@@ -120,6 +140,48 @@ class HeightAdaptivePI:
         if n > c.v_max_mps:
             out = [u * c.v_max_mps / n for u in out]
         return out[0], out[1]
+
+
+GRAVITY_MPS2 = 9.80665
+
+
+class AttitudeLaw:
+    """The lean that brings the UAV over the deck without a velocity loop (ControlConfig.attitude_*); `step` is
+    given the time step, never reads a clock."""
+
+    def __init__(self, config: ControlConfig):
+        self.config = config
+        self._integral = [0.0, 0.0]
+
+    def reset(self) -> None:
+        self._integral = [0.0, 0.0]
+
+    def step(self, error_level: tuple[float, float], rate_level: tuple[float, float], dt: float
+             ) -> tuple[float, float]:
+        """Roll and pitch (rad; pitch nose down to go forward) for the deck at error_level (forward, right; m)
+        from the UAV, moving at rate_level (m/s) relative to it."""
+        c = self.config
+        i_max = c.attitude_i_max_mps2
+        accel = []
+        for axis, (e, de) in enumerate(zip(error_level, rate_level)):
+            self._integral[axis] = min(max(self._integral[axis] + c.attitude_ki_per_s3 * e * dt, -i_max), i_max)
+            accel.append(c.attitude_kp_per_s2 * e + c.attitude_kd_per_s * de + self._integral[axis])
+        a_fwd, a_right = limit_length(accel[0], accel[1], GRAVITY_MPS2 * math.tan(c.attitude_tilt_max_rad))
+        pitch = -math.atan2(a_fwd, GRAVITY_MPS2)
+        roll = math.atan2(a_right * math.cos(pitch), GRAVITY_MPS2)
+        return roll, pitch
+
+
+def climb_thrust(config: ControlConfig, vz_mps: float) -> float:
+    """The thrust that asks GUIDED_NOGPS for the down velocity vz_mps (its climb-rate reading), within 0..1."""
+    speed = config.attitude_speed_down_mps if vz_mps > 0.0 else config.attitude_speed_up_mps
+    return min(max(0.5 - vz_mps / (2.0 * speed), 0.0), 1.0)
+
+
+def limit_length(x: float, y: float, limit: float) -> tuple[float, float]:
+    """The pair no longer than limit, its direction kept."""
+    n = math.hypot(x, y)
+    return (x, y) if n <= limit else (x * limit / n, y * limit / n)
 
 
 def hold_height_vz(config: ControlConfig, height_m: float, target_m: float) -> float:

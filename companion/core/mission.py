@@ -58,7 +58,7 @@ from enum import Enum
 
 from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.control import ControlConfig, descent_share, hold_height_vz, landing_vz
-from companion.core.requests import AutopilotRequest, Disarm, Takeoff
+from companion.core.requests import AutopilotRequest, Disarm, SetMode, Takeoff
 
 # Riding in contact with the position held (touchdown_hold_position), the target is the press's distance since
 # contact below the UAV, up to this many seconds of it: enough to hold the throttle at its lower limit (ArduCopter
@@ -113,6 +113,11 @@ class MissionConfig:
     gps_loss_descent_mps: float = 0.0      # the GPS lost in the air (GPS_RAW_INT without a 3D fix): land at once, at
                                            # least this fast above descent_switch_m; 0: no such rule. The real
                                            # SITL's EKF dead-reckoned 7 s, then its failsafe landed where it was
+    ekf_loss_attitude_landing: bool = False  # the EKF lost in the air with the deck in view (TRACKING, LANDING): fly
+                                           # attitude targets from the camera alone, in the profile's attitude mode
+                                           # (ArduCopter's GUIDED_NOGPS, where its EKF failsafe takes no action), and
+                                           # land at once; without it the failsafe's LAND comes down 1 s later with
+                                           # no position, wherever the wind takes it (faults table: 6 m off the deck)
     touchdown_confirm_s: float = 8.0       # contact without ON_GROUND this long: climb off and land again (the
                                            # real SITL, ship at 1 m/s: ON_GROUND 2.1-4.9 s after contact)
     touchdown_range_max_m: float = 0.35    # preflight: a rangefinder minimum above this cannot tell contact
@@ -192,7 +197,17 @@ class PlatformLost:
         return "platform lost: holding at the re-localization ceiling"
 
 
-Event = Transition | FinalDescent | BackOff | Contact | PlatformLost
+@dataclass(frozen=True)
+class AttitudeFlight:
+    """The EKF was lost in the air: from now until the touchdown the UAV flies on attitude targets from the camera."""
+
+    mode: str
+
+    def __str__(self) -> str:
+        return f"EKF lost: flying on the camera alone, attitude targets in {self.mode}"
+
+
+Event = Transition | FinalDescent | BackOff | Contact | PlatformLost | AttitudeFlight
 
 
 @dataclass(frozen=True)
@@ -215,6 +230,8 @@ class MissionInputs:
     on_ground_reading: bool = False         # the rangefinder reads the ground beside the deck, not the deck
     on_deck_reading: bool = False           # it reads the deck, told by the altitude above home (fused height)
     gps_lost: bool = False                  # the autopilot's GPS has no 3D fix (Health.gps_problem)
+    ekf_lost: bool = False                  # the EKF has no usable horizontal position, or its variances are at its
+                                            # failsafe's level (Health.ekf_problem)
 
 
 @dataclass(frozen=True)
@@ -229,6 +246,7 @@ class MissionOutput:
     requests: tuple[AutopilotRequest, ...] = ()
     events: tuple[Event, ...] = ()
     lost: bool = False
+    attitude: bool = False                  # fly attitude targets, not velocities (ekf_loss_attitude_landing)
 
 
 @dataclass
@@ -247,6 +265,7 @@ class _Memory:
     last_error_m: float | None = None      # the last measured horizontal error (the descent gate's)
     backing_off: bool = False              # LANDING: climbing below the whole-deck height, the error at the hold
     on_ground_since: float | None = None   # LANDED: the autopilot's ON_GROUND since
+    attitude: bool = False                 # on attitude targets since the EKF was lost, until LANDED
 
 
 class Mission:
@@ -267,6 +286,8 @@ class Mission:
         self.m.high_error_since = None
         self.m.final_deadline = self.m.ground_since = None
         self.m.contact_t = None
+        if state == State.LANDED:
+            self.m.attitude = False
 
     @property
     def in_contact(self) -> bool:
@@ -291,6 +312,11 @@ class Mission:
         if x.measured_error_m is not None:
             m.last_error_m = x.measured_error_m
         on_deck_range = self._low_range(x)
+        if self._attitude_rule(x) and not m.attitude and x.armed and self.state in (State.TRACKING, State.LANDING):
+            m.attitude = True
+            events.append(AttitudeFlight(self.profile.attitude_mode))
+        if m.attitude and self.state != State.LANDED and x.mode != self.profile.attitude_mode:
+            requests.append(self._request(x.t, SetMode(self.profile.attitude_mode)))
         lost_for = math.inf if m.last_seen_t is None else x.t - m.last_seen_t
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
 
@@ -357,6 +383,9 @@ class Mission:
                 if ceiling and not m.lost:
                     m.lost = True
                     events.append(PlatformLost())
+                if m.lost and m.attitude:
+                    # No deck and no position: nothing to hold on to, so the autopilot's LAND (without a position).
+                    requests.append(self._request(x.t, SetMode(self.profile.hold_mode("LAND"))))
                 # A deck lost at speed runs out of the view of a UAV that stops: the climb follows its estimate
                 # for a while (dead reckoning), which keeps it below the camera for a short loss.
                 follow = (not m.lost and m.last_seen_t is not None and x.v_platform_world is not None
@@ -370,6 +399,8 @@ class Mission:
                 self._go(State.LANDING, events, "land signal")
             elif self._gps_rule(x) and m.ready_to_land:
                 self._go(State.LANDING, events, "GPS lost: landing now, before the EKF failsafe lands elsewhere")
+            elif m.attitude and x.ekf_lost and m.ready_to_land:
+                self._go(State.LANDING, events, "EKF lost: landing now, on the camera alone")
             else:
                 vz = hold_height_vz(self.control, x.height_m, self.control.tracking_height_m) if x.height_m is not None else 0.0
                 return self._out(vz, True, requests, events)
@@ -435,6 +466,9 @@ class Mission:
             return self._out(vz, not on_deck_range, requests, events, ride=on_deck_range)
 
         return self._out(None, False, requests, events)
+
+    def _attitude_rule(self, x: MissionInputs) -> bool:
+        return x.ekf_lost and self.config.ekf_loss_attitude_landing and self.profile.attitude_mode is not None
 
     def _gps_rule(self, x: MissionInputs) -> bool:
         return x.gps_lost and self.config.gps_loss_descent_mps > 0.0
@@ -556,4 +590,4 @@ class Mission:
     def _out(self, vz, horizontal, requests, events, ride: bool = False, press_down_m: float = 0.0) -> MissionOutput:
         final = self.state == State.LANDING and (self.m.final_deadline is not None or self.m.contact_t is not None)
         return MissionOutput(self.state, vz, horizontal, ride, press_down_m, final,
-                             tuple(r for r in requests if r is not None), tuple(events), self.m.lost)
+                             tuple(r for r in requests if r is not None), tuple(events), self.m.lost, self.m.attitude)

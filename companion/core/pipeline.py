@@ -13,14 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.control import HeightAdaptivePI
+from companion.core.control import AttitudeLaw, HeightAdaptivePI, climb_thrust, limit_length
 from companion.core.detection import Detection, DetectionConfig, PlatformDetector, box_around
 from companion.core.geometry import Geometry, whole_deck_fits_below_m, world_to_level
 from companion.core.height import HeightEstimate, height_above_deck
 from companion.core.markers import FusedDetector, MarkerDetector
 from companion.core.measurement import Measurement, horizontal_error, measure
 from companion.core.mission import LANDED_ON_GROUND, Event, Mission, MissionInputs, Signal, State
-from companion.core.prediction import PlatformEstimate, PlatformPredictor
+from companion.core.prediction import PlatformEstimate, PlatformPredictor, PredictionConfig
 from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.config import CoreConfig
 from companion.core.requests import AutopilotRequest
@@ -53,6 +53,8 @@ class Observation:
     signals: frozenset[Signal] = frozenset()
     latency_s: float = 0.0                                # the frame's age when this step's command leaves
     gps_lost: bool = False                                # the autopilot's GPS has no 3D fix
+    ekf_lost: bool = False                                # the EKF has no usable horizontal position (or is at its
+                                                          # failsafe's variances)
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,17 @@ class Anchor:
     the vehicle's own when the setpoint arrives (forward, right, down m: ArduCopter's BODY_NED position)."""
 
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """An attitude target (mission.ekf_loss_attitude_landing): the lean (rad; the level frame's roll and pitch)
+    and heading, and the thrust as ArduCopter's GUIDED_NOGPS reads it, a climb rate (control.climb_thrust)."""
+
+    roll: float
+    pitch: float
+    yaw: float
+    thrust: float
 
 
 @dataclass(frozen=True)
@@ -79,6 +92,8 @@ class Command:
     height: HeightEstimate | None = None
     anchor: Anchor | None = None  # v_level also holds a position (a position+velocity target,
                                   # mission.touchdown_hold_position); None: velocity only
+    attitude: AttitudeSetpoint | None = None   # fly this instead of a velocity (v_level is None then)
+    relative: PlatformEstimate | None = None   # flying on attitude: the deck relative to the UAV (level frame)
 
 
 LANDED_UNKNOWN = 0          # MAV_LANDED_STATE_UNDEFINED: no EXTENDED_SYS_STATE yet
@@ -107,6 +122,13 @@ class Pipeline:
         self.geometry = Geometry(config.camera)
         self.predictor = PlatformPredictor(config.prediction)
         self.controller = HeightAdaptivePI(config.control)
+        self.attitude_law = AttitudeLaw(config.control)
+        # The deck relative to the UAV in the level frame, from the camera alone: the attitude law's position and
+        # rate when the EKF is lost. The relative acceleration is the UAV's own lean (about 2 m/s^2 at most).
+        self.relative = PlatformPredictor(PredictionConfig(q_model="white_noise", q=1.0, r=RELATIVE_R_M2,
+                                                           path_time_s=0.0, target_index=0,
+                                                           initial_velocity_var=0.25))
+        self._attitude_yaw: float | None = None     # the heading held on attitude targets
         self.mission = Mission(config.mission, config.control, state, profile)
         self._holds_position = config.mission.touchdown_hold_position and profile.anchors_position
         self._t_prev: float | None = None
@@ -181,8 +203,11 @@ class Pipeline:
             final_entry_m=self._final_entry_m,
             on_ground_reading=height is not None and height.source == "ground",
             on_deck_reading=height is not None and height.by_altitude and height.source == "deck",
-            gps_lost=obs.gps_lost,
+            gps_lost=obs.gps_lost, ekf_lost=obs.ekf_lost,
         ))
+        if out.attitude:
+            return self._attitude_command(obs, out, dt, detection, measurement, estimate, height)
+        self._attitude_yaw = None
 
         error = self._target_error(estimate, tel) if out.horizontal else None
         if (out.state == State.RELOCALIZING and not out.horizontal) or out.state == State.LANDED or out.vz_mps is None:
@@ -206,7 +231,7 @@ class Pipeline:
                     lead = obs.latency_s + c.control.lead_link_s + c.control.lead_response_s
                     v_ff = estimate.velocity_after(lead)
                     ff = world_to_level(np.array([v_ff[0], v_ff[1], 0.0]), tel.yaw)
-                    fwd, right = _limit(fwd + float(ff[0]), right + float(ff[1]), c.control.v_max_mps)
+                    fwd, right = limit_length(fwd + float(ff[0]), right + float(ff[1]), c.control.v_max_mps)
             v_level = (fwd, right, out.vz_mps)
             if self._holds_position and (out.ride or out.final):
                 # From the final descent's start, not the contact: the change of GUIDED submode sets ArduCopter's
@@ -216,6 +241,34 @@ class Pipeline:
         yaw_rate = self._yaw_rate(detection, height, tel) if v_level is not None and out.horizontal else 0.0
         return Command(obs.t, out.state, v_level, yaw_rate, out.requests, out.events, out.lost, detection,
                        measurement, estimate, error, height, anchor)
+
+    def _attitude_command(self, obs: Observation, out, dt: float, detection: Detection | None,
+                          measurement: Measurement | None, estimate: PlatformEstimate | None,
+                          height: HeightEstimate | None) -> Command:
+        """The mission flies on attitude targets (the EKF lost): the lean from the deck's place and rate relative
+        to the UAV (camera only), level while it is not in view or in contact, at the heading it had when this
+        began; the vertical law's rate as GUIDED_NOGPS's thrust."""
+        c, tel = self.config, obs.telemetry
+        self.controller.reset()
+        if self._attitude_yaw is None:
+            self._attitude_yaw = tel.yaw
+            self.relative.reset()
+            self.attitude_law.reset()
+        if measurement is not None:
+            self.relative.update(obs.t, measurement.p_level[:2])
+        relative = self.relative.estimate(obs.t)
+        fresh = relative is not None and obs.t - self.relative.t_last <= c.mission.loss_timeout_s
+        roll = pitch = 0.0
+        if out.horizontal and not out.ride and fresh:
+            roll, pitch = self.attitude_law.step(relative.p_world, relative.v_world, dt)
+        else:
+            self.attitude_law.reset()
+        attitude = None
+        if out.vz_mps is not None:
+            attitude = AttitudeSetpoint(roll, pitch, self._attitude_yaw, climb_thrust(c.control, out.vz_mps))
+        error = relative.p_world if fresh and out.horizontal else None
+        return Command(obs.t, out.state, None, 0.0, out.requests, out.events, out.lost, detection, measurement,
+                       estimate, error, height, attitude=attitude, relative=relative)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
         """On the deck (from the contact, landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the
@@ -305,9 +358,5 @@ def _next_search_box(config: DetectionConfig, detection: Detection | None,
 
 
 _MAX_SEARCH_BOX_PX = 1e5
+RELATIVE_R_M2 = 0.03 ** 2     # the camera's measurement of the deck's place: a few centimetres at 4 m
 
-
-def _limit(fwd: float, right: float, v_max: float) -> tuple[float, float]:
-    """The horizontal command no faster than v_max, its direction kept."""
-    n = math.hypot(fwd, right)
-    return (fwd, right) if n <= v_max else (fwd * v_max / n, right * v_max / n)

@@ -38,7 +38,7 @@ from companion.core.autopilot_profile import ARDUPILOT, AutopilotProfile
 from companion.core.config import CoreConfig, require_positive
 from companion.core.cycle_mission import CycleMission
 from companion.core.mission import LANDED_ON_GROUND, PlatformLost, Signal, State, Transition
-from companion.core.pipeline import Anchor, Command, Observation, Pipeline, Telemetry, initial_state
+from companion.core.pipeline import Anchor, AttitudeSetpoint, Command, Observation, Pipeline, Telemetry, initial_state
 from companion.core.requests import AutopilotRequest, Disarm, SetMode
 
 # Modes the companion may leave the vehicle in when it stops commanding. RTL is not among them: ArduCopter's
@@ -56,7 +56,7 @@ class SafetySettings:
     max_position_age_s: float = 0.5           # LOCAL_POSITION_NED: the EKF's world frame
     max_range_age_s: float = 1.0              # DISTANCE_SENSOR
     max_frame_age_s: float = 0.5
-    max_status_age_s: float = 3.0             # EKF_STATUS_REPORT, GPS_RAW_INT once reported (asked for at 2 Hz)
+    max_status_age_s: float = 3.0             # EKF_STATUS_REPORT, GPS_RAW_INT once reported (asked for at 5, 2 Hz)
     # Who may send takeoff, land and abort: MAVLink (system, component) ids; by default a ground station's
     # (255, 190), as `companion signal` sends. A filter against accidents, not security: anyone can claim 255.
     operator_system_ids: tuple[int, ...] = (255,)
@@ -154,6 +154,7 @@ class Decision:
     transitions: tuple[Transition, ...] = ()
     error_m: float | None = None                 # horizontal distance the controller acted on
     anchor: Anchor | None = None                 # what the setpoint also holds (Command.anchor)
+    attitude: AttitudeSetpoint | None = None             # an attitude target instead of the setpoint (Command.attitude)
 
 
 class Supervisor:
@@ -245,7 +246,8 @@ class Supervisor:
         before = self.state
         command = self.pipeline.step(Observation(t, tel, x.frame, signals=frozenset(signals),
                                                  latency_s=x.frame_latency_s,
-                                                 gps_lost=x.health.gps_problem is not None))
+                                                 gps_lost=x.health.gps_problem is not None,
+                                                 ekf_lost=x.health.ekf_problem is not None))
         if command.state != before:
             self._touched_down = before == State.LANDING and command.state == State.LANDED
         if self.cycles is not None:
@@ -254,7 +256,9 @@ class Supervisor:
         for event in command.events:
             self._out.say(Severity.WARNING if isinstance(event, PlatformLost) else Severity.INFO, str(event))
 
-        ours = self.profile.in_control(tel.mode)
+        # On attitude targets the companion's own request takes the vehicle to the attitude mode: still ours.
+        ours = self.profile.in_control(tel.mode) or (command.attitude is not None
+                                                     and tel.mode == self.profile.attitude_mode)
         if command.state == State.LANDED:
             self.in_control = False
         elif not self.in_control and ours:
@@ -269,13 +273,15 @@ class Supervisor:
             # touchdown is that the companion's call: a pilot who armed by hand keeps the vehicle armed.
             if not isinstance(request, Disarm) or self._touched_down:
                 self._out.requests.append(request)
-        setpoint, anchor = None, None
+        setpoint, anchor, attitude = None, None, None
         streaming = self.in_control or claiming or self.profile.keep_streaming(tel.mode, tel.armed)
         if streaming and command.v_level is not None:
             setpoint, anchor = (*command.v_level, command.yaw_rate), command.anchor
+        elif streaming and command.attitude is not None:
+            attitude = command.attitude
         elif self.profile.keep_streaming(tel.mode, tel.armed):
             setpoint = (0.0, 0.0, 0.0, 0.0)
-        return self._decision(t, command, setpoint, anchor)
+        return self._decision(t, command, setpoint, anchor, attitude)
 
     def _claim(self, t: float, mode: str, state: State) -> bool:
         """Whether the companion streams to take control now: on an autopilot that wants the stream running
@@ -457,14 +463,14 @@ class Supervisor:
 
     def _decision(self, t: float, command: Command | None,
                   setpoint: tuple[float, float, float, float] | None = None,
-                  anchor: Anchor | None = None) -> Decision:
+                  anchor: Anchor | None = None, attitude: AttitudeSetpoint | None = None) -> Decision:
         out, self._out = self._out, _Outbox()
         error = None
         if command is not None and command.error_level is not None and self.in_control:
             error = float(math.hypot(*command.error_level))
         transitions = tuple(e for e in command.events if isinstance(e, Transition)) if command else ()
         return Decision(t, self.state, self.in_control, setpoint, tuple(out.requests), tuple(out.acks),
-                        tuple(out.texts), command, transitions, error, anchor)
+                        tuple(out.texts), command, transitions, error, anchor, attitude)
 
 
 class _Outbox:

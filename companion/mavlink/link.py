@@ -59,7 +59,7 @@ from companion.mavlink.signing import (Signing, SigningState, UNITS_PER_S, signa
 from companion.mavlink.timeline import Timeline
 from companion.core.autopilot_profile import AutopilotProfile, profile_for
 from companion.core.requests import Arm, AutopilotRequest, Disarm, SetMode, Takeoff
-from companion.core.pipeline import Anchor, Telemetry
+from companion.core.pipeline import Anchor, AttitudeSetpoint, Telemetry
 
 # mavutil picks its dialect, and so MAVLink 1 or 2, from this variable when it is imported.
 os.environ["MAVLINK20"] = "1"
@@ -75,8 +75,8 @@ logging.getLogger(mavlink.__name__).setLevel(logging.WARNING)
 # Message rates in Hz of autopilot time; 0 or less turns a message off.
 DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
     "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0, "DISTANCE_SENSOR": 10.0, "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "EKF_STATUS_REPORT": 2.0, "GPS_RAW_INT": 2.0,
-}
+    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "EKF_STATUS_REPORT": 5.0, "GPS_RAW_INT": 2.0,
+}   # EKF_STATUS_REPORT at 5 Hz: ArduCopter's EKF failsafe acts after 1 s of bad checks, the companion must act first
 # EKF_STATUS_REPORT flags a local-position flight needs: attitude, horizontal velocity, relative
 # horizontal and absolute vertical position.
 EKF_NEEDED_FLAGS = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL
@@ -114,6 +114,21 @@ ANCHORED_VELOCITY_YAW_RATE_MASK = VELOCITY_YAW_RATE_MASK & ~(
     mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
     | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 
+# SET_ATTITUDE_TARGET with the attitude and thrust used, the body rates ignored (ArduCopter takes all three or none).
+ATTITUDE_ANGLES_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                        | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                        | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> list[float]:
+    """(w, x, y, z) of a ZYX rotation: yaw, then pitch, then roll (rad)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+
+
 # Heartbeats that carry an autopilot's id in their autopilot field but do not come from a vehicle.
 _NOT_A_VEHICLE = frozenset({
     mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL,
@@ -142,16 +157,21 @@ class CommandTimeout(LinkError):
     """A command got no COMMAND_ACK after all its attempts."""
 
 
+# ArduCopter's EKF failsafe counts every check with its variances at or above FS_EKF_THRESH (0.8 by default,
+# ekf_check.cpp) and lands after 1 s of them: the companion calls the EKF lost from there on.
+EKF_FAILSAFE_VARIANCE = 0.8
+
+
 @dataclass(frozen=True)
 class EkfStatus:
     t: float | None
     flags: int                                    # EKF_STATUS_FLAGS
-    worst_variance: float                         # the largest of its variances; 1.0 is ArduPilot's failsafe level
+    worst_variance: float                         # the largest of its variances (ArduPilot's scale: see below)
 
     @property
     def healthy(self) -> bool:
         return (self.flags & EKF_NEEDED_FLAGS == EKF_NEEDED_FLAGS and not self.flags & mavlink.EKF_UNINITIALIZED
-                and self.worst_variance < 1.0)
+                and self.worst_variance < EKF_FAILSAFE_VARIANCE)
 
     @property
     def problem(self) -> str | None:
@@ -159,7 +179,7 @@ class EkfStatus:
         if self.healthy:
             return None
         return (f"EKF not healthy (flags {self.flags:#x}"
-                f"{', variance at failsafe level' if self.worst_variance >= 1 else ''})")
+                f"{', variance at failsafe level' if self.worst_variance >= EKF_FAILSAFE_VARIANCE else ''})")
 
 
 @dataclass(frozen=True)
@@ -244,6 +264,7 @@ class _Setpoint:
     values: tuple[float, float, float, float]      # forward, right, down (m/s), yaw rate (rad/s)
     t: float                                       # when the application gave it, autopilot time
     anchor: Anchor | None = None                   # also holding a position
+    attitude: AttitudeSetpoint | None = None       # an attitude target instead (values unused)
 
 
 def _open_transport(spec: ConnectionSpec, system: int, component: int):
@@ -839,6 +860,22 @@ class MavlinkLink:
             self._time_boot_ms(), *self.target, mavlink.MAV_FRAME_BODY_NED, mask,
             *(anchor.offset if anchor else (0.0, 0.0, 0.0)), v_fwd, v_right, v_down, 0.0, 0.0, 0.0, 0.0, yaw_rate)
 
+    def send_attitude(self, target: AttitudeSetpoint) -> None:
+        """SET_ATTITUDE_TARGET: the lean and heading as a quaternion, no body rates, the thrust as ArduCopter's
+        GUIDED and GUIDED_NOGPS read it (a climb rate). Streamed like a velocity setpoint; once older than the
+        stream's hold, it is replaced by level at the same heading with no climb."""
+        values = (target.roll, target.pitch, target.yaw, target.thrust)
+        if not _finite(*values) or not 0.0 <= target.thrust <= 1.0:
+            raise LinkError(f"send_attitude: not a usable attitude target {target}")
+        now = self._now()
+        self._setpoint = _Setpoint((0.0, 0.0, 0.0, 0.0), now if now is not None else 0.0, attitude=target)
+        self._send_attitude(target)
+
+    def _send_attitude(self, target: AttitudeSetpoint) -> None:
+        self._to_autopilot().mav.set_attitude_target_send(
+            self._time_boot_ms(), *self.target, ATTITUDE_ANGLES_MASK,
+            euler_to_quaternion(target.roll, target.pitch, target.yaw), 0.0, 0.0, 0.0, target.thrust)
+
     def stream_setpoints(self, rate_hz: float = 20.0, hold_s: float = 1.0) -> None:
         """Resend the last setpoint at rate_hz (autopilot time) until stop_streaming(), so the autopilot
         never sees a gap, whatever the camera does. A setpoint older than hold_s is replaced by a stop
@@ -862,7 +899,11 @@ class MavlinkLink:
             setpoint, now = self._setpoint, self._now()
             if setpoint is None or now is None:
                 continue
-            if now - setpoint.t <= hold_s:
+            fresh = now - setpoint.t <= hold_s
+            if setpoint.attitude is not None:
+                self._send_attitude(setpoint.attitude if fresh else
+                                    dataclasses.replace(setpoint.attitude, roll=0.0, pitch=0.0, thrust=0.5))
+            elif fresh:
                 self._send_setpoint(setpoint.values, setpoint.anchor)
             else:
                 self._send_setpoint((0.0, 0.0, 0.0, 0.0))

@@ -34,7 +34,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from companion.config import load_config
+from companion.config import CompanionConfig, load_config
 from companion.core.cycle_mission import CycleConfig
 from companion.core.mission import FinalDescent, State
 from sitl_mock.lab.harness import LockstepFlight
@@ -148,12 +148,12 @@ class _Injection:
     failsafes_before: int = 0
 
 
-def fly_to_injection(state: str, seed: int) -> _Injection:
+def fly_to_injection(state: str, seed: int, config: CompanionConfig | None = None) -> _Injection:
     """The flight up to the moment a fault is injected in `state` (the same for every fault: a run of many
-    faults copies it, `run_group`)."""
+    faults copies it, `run_group`); the companion's config is the table's (CONFIG) unless given."""
     scenario = Scenario()
     scenario = dataclasses.replace(scenario, camera=dataclasses.replace(scenario.camera, rate_hz=CAMERA_HZ))
-    flight = LockstepFlight(scenario, load_config(CONFIG), CYCLE, seed, MAX_SIM_S)
+    flight = LockstepFlight(scenario, config or load_config(CONFIG), CYCLE, seed, MAX_SIM_S)
     world, ap = flight.world, flight.autopilot
     seen_decision = None
     tracking_since: float | None = None
@@ -170,13 +170,13 @@ def fly_to_injection(state: str, seed: int) -> _Injection:
     return _Injection(flight, None, flight.state.value, seen_decision)
 
 
-def run_trial(trial: Trial, single_thread: bool = False) -> TrialResult:
+def run_trial(trial: Trial, single_thread: bool = False, config: CompanionConfig | None = None) -> TrialResult:
     if single_thread:
         import cv2
 
         cv2.setNumThreads(1)
     wall0 = time.perf_counter()
-    return inject_and_fly(fly_to_injection(trial.state, trial.seed), trial, wall0)
+    return inject_and_fly(fly_to_injection(trial.state, trial.seed, config), trial, wall0)
 
 
 def run_group(trials_at: list[Trial], single_thread: bool = False) -> list[TrialResult]:
@@ -280,6 +280,8 @@ def _companion_summary(states: list[str], texts: list[str], hold: str) -> str:
         notes.append(f"asked for {hold}")
     if any("pilot has control" in t for t in texts):
         notes.append("let go (mode changed)")
+    if any(t.startswith("EKF lost: flying on the camera alone") for t in texts):
+        notes.append("on attitude targets")
     if any(t.startswith("battery low") for t in texts):
         notes.append("battery low")
     return path + (f" ({', '.join(notes)})" if notes else "")

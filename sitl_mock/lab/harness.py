@@ -41,8 +41,8 @@ from companion.core.supervisor import Decision, Health, StepInputs, Supervisor
 from companion.mavlink.link import EkfStatus, GpsStatus
 from companion.mavlink.telemetry import Attitude, Home, LocalPosition, TelemetryHistory, Vehicle, rangefinder_reading
 from companion.core.autopilot_profile import ARDUPILOT, PROFILES, AutopilotProfile
-from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, Autopilot, Disarm, Frame, MavResult,
-                                 PositionTarget, Request, SetMode, Takeoff)
+from sitl_mock.sim.autopilot import (IGNORE_ACC, IGNORE_POS, IGNORE_YAW, Arm, AttitudeTarget, Autopilot, Disarm,
+                                     Frame, MavResult, PositionTarget, Request, SetMode, Takeoff)
 from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.sim.camera_feed import CameraFeed, CapturedFrame
 from sitl_mock.sim.scenario import Scenario
@@ -160,7 +160,7 @@ class CommandLink:
         self.profile = profile
         self.latency_s = latency_s
         self.rejected: list[tuple[float, Request]] = []
-        self._queue: deque[tuple[float, Request | PositionTarget]] = deque()
+        self._queue: deque[tuple[float, Request | PositionTarget | AttitudeTarget]] = deque()
 
     def send(self, t: float, decision: Decision) -> None:
         for request in decision.requests:
@@ -172,12 +172,17 @@ class CommandLink:
             target = PositionTarget(Frame.BODY_NED, mask, position=anchor.offset if anchor else (0.0, 0.0, 0.0),
                                     velocity=tuple(velocity), yaw_rate=yaw_rate)
             self._queue.append((t + self.latency_s, target))
+        if decision.attitude is not None:
+            a = decision.attitude
+            self._queue.append((t + self.latency_s, AttitudeTarget(a.roll, a.pitch, a.yaw, a.thrust)))
 
     def deliver(self, t: float) -> None:
         while self._queue and self._queue[0][0] <= t + _TIME_EPS_S:
             _, message = self._queue.popleft()
             if isinstance(message, PositionTarget):
                 self.autopilot.set_position_target(message)
+            elif isinstance(message, AttitudeTarget):
+                self.autopilot.set_attitude_target(message)
             elif self.autopilot.command(message) != MavResult.ACCEPTED:
                 self.rejected.append((t, message))
 
