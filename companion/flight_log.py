@@ -30,6 +30,7 @@ Columns (SI units; frames as DESIGN.md "Conventions"):
     roll, pitch, yaw         rad
     range_m                  the rangefinder reading
     landed_state, armed, mode  MAV_LANDED_STATE, 1/0, ArduCopter mode name
+    cmd_roll, _pitch, _thrust  the attitude command instead of a velocity (the EKF lost): rad, and the thrust 0..1
 
 Recording (`Recorder`, read back by `read_recording`): a folder with
 ``frames/NNNNNNNN.png`` and ``recording.jsonl``, one JSON object a line:
@@ -67,7 +68,7 @@ COLUMNS = (
     "t", "state", "error_x", "error_y", "target_x", "target_y", "p_level_x", "p_level_y", "p_level_z",
     "detected", "confidence", "height_m", "height_source", "cmd_v_fwd", "cmd_v_right", "cmd_v_down",
     "requests", "events", "uav_n", "uav_e", "uav_d", "roll", "pitch", "yaw", "range_m",
-    "landed_state", "armed", "mode",
+    "landed_state", "armed", "mode", "cmd_roll", "cmd_pitch", "cmd_thrust",
 )
 MIN_FLIGHT_BYTES = 1024         # room for the first lines, a row and the truncation line
 _FLIGHT_FILE = re.compile(r"flight-(\d+)-.*\.csv")
@@ -92,6 +93,7 @@ def _row(command: Command, telemetry: Telemetry) -> list[str]:
         ";".join(str(r) for r in c.requests), ";".join(str(e) for e in c.events),
         *_nums(tel.p_local, 3), _num(tel.roll), _num(tel.pitch), _num(tel.yaw), _num(tel.range_m),
         str(tel.landed_state), "1" if tel.armed else "0", tel.mode,
+        *_nums((c.attitude.roll, c.attitude.pitch, c.attitude.thrust) if c.attitude else None, 3),
     ]
 
 

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from companion.core.control import ControlConfig, HeightAdaptivePI, hold_height_vz, landing_vz
+from companion.core.control import AttitudeLaw, ControlConfig, HeightAdaptivePI, climb_thrust, hold_height_vz, landing_vz
 
 PAPER = ControlConfig()
 
@@ -97,3 +97,38 @@ def test_a_descent_gate_out_of_order_is_refused(full, hold):
 def test_height_hold_is_limited():
     assert hold_height_vz(PAPER, 10.0, 4.0) == PAPER.vz_max_mps      # far too high: descend at the limit
     assert hold_height_vz(PAPER, 3.9, 4.0) == pytest.approx(-0.1)
+
+
+def test_the_attitude_law_leans_towards_the_deck_and_against_its_rate_within_the_tilt_limit():
+    law = AttitudeLaw(ControlConfig())
+    roll, pitch = law.step((0.5, 0.0), (0.0, 0.0), 0.0)       # the deck 0.5 m ahead: nose down, no roll
+    assert pitch == pytest.approx(-math.atan(1.44 * 0.5 / 9.80665)) and roll == 0.0
+    roll, pitch = law.step((0.0, 0.3), (0.0, -0.4), 0.0)      # right of the UAV but closing: the rate wins
+    assert roll < 0.0 and pitch == 0.0
+    roll, pitch = law.step((30.0, 40.0), (0.0, 0.0), 0.0)     # far off: the lean at its limit, the direction kept
+    lean = math.atan(math.hypot(math.tan(roll) / math.cos(pitch), math.tan(pitch)))
+    assert lean == pytest.approx(math.radians(12.0), abs=1e-6)
+    assert math.tan(roll) / math.cos(pitch) / -math.tan(pitch) == pytest.approx(40.0 / 30.0)
+
+
+def test_the_attitude_laws_integral_removes_a_steady_offset_and_is_bounded():
+    law = AttitudeLaw(ControlConfig())
+    first = law.step((0.1, 0.0), (0.0, 0.0), 0.1)[1]
+    for _ in range(100):
+        later = law.step((0.1, 0.0), (0.0, 0.0), 0.1)[1]
+    assert later < first                                      # leaning further forward as the error persists
+    for _ in range(10_000):
+        law.step((5.0, 0.0), (0.0, 0.0), 0.1)
+    law_p = AttitudeLaw(ControlConfig(attitude_ki_per_s3=0.0))
+    assert math.tan(-law.step((0.1, 0.0), (0.0, 0.0), 0.0)[1]) * 9.80665 == pytest.approx(
+        math.tan(-law_p.step((0.1, 0.0), (0.0, 0.0), 0.0)[1]) * 9.80665 + 1.0)   # the integral at its 1 m/s^2 cap
+    law.reset()
+    assert law.step((0.1, 0.0), (0.0, 0.0), 0.0) == law_p.step((0.1, 0.0), (0.0, 0.0), 0.0)
+
+
+def test_climb_thrust_is_arducopters_reading_of_the_thrust_as_a_climb_rate():
+    c = ControlConfig()
+    assert climb_thrust(c, 0.0) == 0.5
+    assert climb_thrust(c, 0.3) == pytest.approx(0.5 - 0.3 / 3.0)     # down: WPNAV_SPEED_DN 1.5 m/s is thrust 0
+    assert climb_thrust(c, -1.0) == pytest.approx(0.5 + 1.0 / 5.0)    # up: WPNAV_SPEED_UP 2.5 m/s is thrust 1
+    assert climb_thrust(c, 2.0) == 0.0 and climb_thrust(c, -9.0) == 1.0

@@ -23,7 +23,7 @@ from companion.mavlink.connection import ConnectionSpec, LinkError, parse_connec
 from companion.mavlink.link import CommandTimeout, EkfStatus, MavlinkLink
 from companion.mavlink.telemetry import Attitude, History, interpolate_attitude, nearest_reading, rangefinder_reading
 from companion.mavlink.timeline import Timeline
-from companion.core.pipeline import Anchor
+from companion.core.pipeline import Anchor, AttitudeSetpoint
 from companion.core.requests import Takeoff
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -529,6 +529,36 @@ def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_beco
             await sim_seconds(link, 0.8)             # past hold_s: the stream sends a velocity-only stop
             assert mock.autopilot._guided.kind == "vel"
             link.stop_streaming()
+        finally:
+            link.close()
+
+    run(scenario())
+
+
+def test_an_attitude_target_over_the_wire_flies_guided_nogps_and_a_stale_one_levels_with_no_climb(mock):
+    async def scenario():
+        link = await streaming(mock)
+        try:
+            for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(3.0)):
+                assert (await step).accepted
+            await until(lambda: link.local_position.p_ned[2] < -2.8, "the climb to 3 m")
+            assert (await link.set_mode("GUIDED_NOGPS")).accepted
+            yaw = link.attitude.yaw
+            link.send_attitude(AttitudeSetpoint(math.radians(4.0), math.radians(-2.0), yaw, 0.4))
+            link.stream_setpoints(rate_hz=20.0, hold_s=0.5)
+            await sim_seconds(link, 0.3)
+            guided = mock.autopilot._guided          # what the mock autopilot made of SET_ATTITUDE_TARGET
+            assert guided.kind == "angle"
+            assert guided.tilt == pytest.approx((math.radians(4.0), math.radians(-2.0)), abs=1e-5)
+            assert guided.yaw_target == pytest.approx(yaw, abs=1e-5)
+            assert guided.climb_mps == pytest.approx(-0.3)          # thrust 0.4: 0.2 of WPNAV_SPEED_DN (1.5 m/s) down
+            await sim_seconds(link, 0.5)             # past hold_s: level at the same heading, thrust 0.5
+            guided = mock.autopilot._guided
+            assert guided.tilt == (0.0, 0.0) and guided.climb_mps == 0.0
+            assert guided.yaw_target == pytest.approx(yaw, abs=1e-5)
+            link.stop_streaming()
+            with pytest.raises(LinkError):
+                link.send_attitude(AttitudeSetpoint(0.0, 0.0, yaw, 1.5))   # no thrust beyond 0..1 leaves
         finally:
             link.close()
 

@@ -9,6 +9,7 @@ from companion.core.mission import (
     LANDED_IN_AIR, LANDED_ON_GROUND, MODE_GUIDED, BackOff, Contact, Mission, MissionConfig, MissionInputs, PlatformLost, Signal,
     State,
 )
+from companion.core.autopilot_profile import PX4
 from companion.core.requests import SetMode, Takeoff
 
 CONTROL = ControlConfig()
@@ -94,6 +95,40 @@ def test_a_gps_lost_in_the_air_lands_at_once_and_faster_with_the_gate_kept():
     assert m.step(inputs(0.2, gps_lost=True, measured_error_m=0.225)).vz_mps == pytest.approx(0.5)  # the gate
     assert m.step(inputs(0.3, gps_lost=True, height_m=0.6, range_m=0.6)).vz_mps == 2.0             # below the switch
     assert m.step(inputs(0.4, height_m=3.0, range_m=3.0)).vz_mps == 0.3                            # the GPS back
+
+
+def test_an_ekf_lost_in_the_air_flies_attitude_in_guided_nogps_and_lands_at_once_until_landed():
+    assert not mission().step(inputs(0.1, ekf_lost=True)).attitude          # ekf_loss_attitude_landing off: nothing
+    m = mission(ekf_loss_attitude_landing=True)
+    out = m.step(inputs(0.1, ekf_lost=True))
+    assert out.attitude and out.state == State.LANDING and out.horizontal
+    assert [str(e) for e in out.events][0] == "EKF lost: flying on the camera alone, attitude targets in GUIDED_NOGPS"
+    assert list(out.requests) == [SetMode("GUIDED_NOGPS")]
+    assert m.step(inputs(0.2, ekf_lost=True)).requests == ()                # asked again only after request_retry_s
+    assert list(m.step(inputs(1.2, ekf_lost=True)).requests) == [SetMode("GUIDED_NOGPS")]
+    # In the mode, the EKF back: still on attitude until the landing is over (latched), no more requests.
+    out = m.step(inputs(1.3, mode="GUIDED_NOGPS"))
+    assert out.attitude and out.requests == () and out.state == State.LANDING
+    # The operator's abort: tracking on attitude, landing again only once at the tracking height.
+    out = m.step(inputs(1.4, mode="GUIDED_NOGPS", ekf_lost=True, height_m=2.0, range_m=2.0, signals={Signal.ABORT}))
+    assert out.state == State.TRACKING and out.attitude
+    assert m.step(inputs(1.5, mode="GUIDED_NOGPS", ekf_lost=True, height_m=2.0, range_m=2.0)).state == State.TRACKING
+    assert m.step(inputs(1.6, mode="GUIDED_NOGPS", ekf_lost=True)).state == State.LANDING     # at height again
+    # Down on the deck: the autopilot's ON_GROUND is the touchdown (contact needs no stale EKF speeds), and the
+    # latch ends there.
+    low = dict(mode="GUIDED_NOGPS", ekf_lost=True, seen=False, height_m=0.1, range_m=0.1, landed_state=LANDED_ON_GROUND,
+               v_uav_world=None, v_platform_world=None, vz_uav_mps=None)
+    out = m.step(inputs(2.0, **low))
+    assert out.state == State.LANDED and not out.attitude and not m.attitude
+
+
+def test_an_ekf_lost_while_taking_off_or_on_an_autopilot_without_an_attitude_mode_is_left_to_its_failsafe():
+    m = Mission(MissionConfig(ekf_loss_attitude_landing=True), CONTROL, State.TAKING_OFF)
+    assert not m.step(inputs(0.1, ekf_lost=True, height_m=2.0, alt_above_home_m=2.0)).attitude
+    px4 = Mission(MissionConfig(ekf_loss_attitude_landing=True), CONTROL, State.TRACKING, PX4)
+    px4.m.last_seen_t, px4.m.ready_to_land = 0.0, True
+    out = px4.step(inputs(0.1, ekf_lost=True, mode="OFFBOARD"))
+    assert not out.attitude and out.state == State.TRACKING
 
 
 def test_loss_for_more_than_half_a_second_relocalizes_from_tracking_and_landing():

@@ -145,3 +145,27 @@ def test_operator_commands_are_taken_only_from_the_configured_senders():
     assert d.state == State.LANDED and not d.requests and s.refused_senders == 1
     d = s.step(StepInputs(DT, ground(), Health(), None, (OperatorCommand(Signal.TAKEOFF, source=(255, 190)),)))
     assert d.acks[0].result == AckResult.ACCEPTED and d.state == State.TAKING_OFF
+
+
+def test_on_attitude_targets_guided_nogps_is_the_companions_and_a_camera_hold_lands_instead_of_brake():
+    s = supervisor()
+    s.start(0.0, air())
+    s.pipeline.mission.state = State.TRACKING                 # tracking the deck (last seen just now)
+    s.pipeline.mission.m.last_seen_t, s.pipeline.mission.m.ready_to_land = 0.0, True
+    lost = dict(ekf_problem="EKF not healthy (flags 0x1a7, variance at failsafe level)")
+    d = s.step(inputs(DT, air(), **lost))
+    assert d.state == State.LANDING and SetMode("GUIDED_NOGPS") in d.requests
+    assert d.in_control and d.setpoint is None and d.attitude is not None
+    d = s.step(inputs(2 * DT, air("GUIDED_NOGPS"), **lost))   # the mode taken: still ours, still on attitude
+    assert d.in_control and d.attitude is not None and not any("pilot" in x.text for x in d.texts)
+    d = s.step(inputs(3 * DT, air("GUIDED_NOGPS"), frame_age_s=CONFIG.service.safety.camera_hold_after_s + 0.1,
+                      **lost))
+    assert SetMode("LAND") in d.requests and not d.in_control  # BRAKE needs the position the EKF has lost
+
+
+def test_guided_nogps_chosen_by_a_pilot_is_not_the_companions():
+    s = supervisor()
+    s.start(0.0, air())
+    d = s.step(inputs(DT, air("GUIDED_NOGPS")))
+    assert not d.in_control and d.setpoint is None and d.attitude is None
+    assert any("pilot has control" in x.text for x in d.texts)

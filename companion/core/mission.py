@@ -290,6 +290,11 @@ class Mission:
             self.m.attitude = False
 
     @property
+    def attitude(self) -> bool:
+        """Flying on attitude targets since the EKF was lost (ekf_loss_attitude_landing), until LANDED."""
+        return self.m.attitude
+
+    @property
     def in_contact(self) -> bool:
         """LANDING, on the deck since a contact, waiting for the autopilot's ON_GROUND."""
         return self.state == State.LANDING and self.m.contact_t is not None

@@ -8,6 +8,7 @@ come in with the observation; nothing here reads a clock, a socket or a file.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -147,6 +148,13 @@ class Pipeline:
         return self.mission.state
 
     def step(self, obs: Observation) -> Command:
+        if self.mission.attitude:
+            # On attitude targets since the EKF was lost: its local frame is gone (ArduCopter's SITL stopped sending
+            # LOCAL_POSITION_NED, and the last one stood), so nothing here may use it: the height is the
+            # rangefinder's, the deck's place the camera's, and contact needs no speeds (they were stale and refused
+            # one for 8 s on the real SITL).
+            obs = dataclasses.replace(obs, telemetry=dataclasses.replace(obs.telemetry, p_local=None, v_local=None,
+                                                                         alt_above_home_m=None))
         c, tel = self.config, obs.telemetry
         dt = 0.0 if self._t_prev is None else max(obs.t - self._t_prev, 0.0)
         self._t_prev = obs.t

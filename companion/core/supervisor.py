@@ -409,7 +409,8 @@ class Supervisor:
         self.pending.clear()
         self._handover = None
         if hold:
-            mode = self.profile.hold_mode(self.safety.hold_mode)
+            # On attitude targets the EKF is lost: a hold that needs a position (BRAKE, LOITER) would be refused.
+            mode = self.profile.hold_mode("LAND" if self.pipeline.mission.attitude else self.safety.hold_mode)
             self._handover = SetMode(mode)
             self._asked_t = self._last_t
             self._out.say(Severity.WARNING, f"{why}: switching to {mode}")
