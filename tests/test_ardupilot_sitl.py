@@ -27,6 +27,23 @@ def test_a_gps_lost_while_tracking_on_the_real_arducopter_lands_on_the_deck_befo
     assert ok, summary + "\n" + "\n".join(lines[-40:])
 
 
+def test_an_ekf_lost_while_tracking_on_the_real_arducopter_lands_on_the_deck_in_guided_nogps(arducopter_sitl, tmp_path):
+    # Without the GPS-lost rule the GPS's loss becomes the EKF's about 7 s later (no horizontal position in
+    # EKF_STATUS_REPORT); the companion then takes GUIDED_NOGPS, where the EKF failsafe that follows 1 s later
+    # takes no action, and lands by attitude targets. Measured at 021b18d (ship 1 m/s): the EKF lost 7.7 s after
+    # the GPS, contact 12.9 s later, 0.110 m from the deck's centre.
+    config = tmp_path / "no_gps_rule.yaml"
+    config.write_text("extends: ardupilot\nmission:\n  gps_loss_descent_mps: 0.0\ncycles:\n  land_after_s: 20.0\n")
+    binary, _ = arducopter_sitl
+    lines = []
+    ok, summary = run_ardupilot_demo(binary, cycles=1, ship_speed_mps=1.0, config=str(config), echo=lines.append,
+                                     gps_off_in_tracking_s=0.5)
+    assert any("TRACKING -> LANDING: EKF lost" in line for line in lines), "\n".join(lines[-40:])
+    assert any("DO_SET_MODE (set_mode=GUIDED_NOGPS): ACCEPTED" in line for line in lines)
+    assert not any("changed to LAND" in line for line in lines)
+    assert ok, summary + "\n" + "\n".join(lines[-40:])
+
+
 def test_a_gps_loss_in_a_guided_hover_ends_in_the_ekf_failsafe_s_land_after_dead_reckoning(arducopter_sitl):
     # What the mock's gps_losses fault models (sitl_mock/sim/faults.py): no GPS, the EKF dead-reckons with its
     # variances low, and about 8 s later ArduCopter's EKF failsafe (FS_EKF_ACTION 1) switches GUIDED to LAND.
