@@ -94,7 +94,6 @@ class Command:
     anchor: Anchor | None = None  # v_level also holds a position (a position+velocity target,
                                   # mission.touchdown_hold_position); None: velocity only
     attitude: AttitudeSetpoint | None = None   # fly this instead of a velocity (v_level is None then)
-    relative: PlatformEstimate | None = None   # flying on attitude: the deck relative to the UAV (level frame)
 
 
 LANDED_UNKNOWN = 0          # MAV_LANDED_STATE_UNDEFINED: no EXTENDED_SYS_STATE yet
@@ -265,18 +264,19 @@ class Pipeline:
         if measurement is not None:
             self.relative.update(obs.t, measurement.p_level[:2])
         relative = self.relative.estimate(obs.t)
-        fresh = relative is not None and obs.t - self.relative.t_last <= c.mission.loss_timeout_s
+        # Seen lately; or in the final descent, where the deck is too close to be seen whole: its estimate moved on.
+        usable = relative is not None and (obs.t - self.relative.t_last <= c.mission.loss_timeout_s or out.final)
         roll = pitch = 0.0
-        if out.horizontal and not out.ride and fresh:
+        if out.horizontal and not out.ride and usable:
             roll, pitch = self.attitude_law.step(relative.p_world, relative.v_world, dt)
         else:
             self.attitude_law.reset()
         attitude = None
         if out.vz_mps is not None:
             attitude = AttitudeSetpoint(roll, pitch, self._attitude_yaw, climb_thrust(c.control, out.vz_mps))
-        error = relative.p_world if fresh and out.horizontal else None
+        error = relative.p_world if usable and out.horizontal else None
         return Command(obs.t, out.state, None, 0.0, out.requests, out.events, out.lost, detection, measurement,
-                       estimate, error, height, attitude=attitude, relative=relative)
+                       estimate, error, height, attitude=attitude)
 
     def _ride_estimate(self, t: float, tel: Telemetry) -> None:
         """On the deck (from the contact, landed, or taking off and still ON_GROUND: ArduCopter's land_complete) the
