@@ -68,7 +68,8 @@ class ControlConfig:
     # 1 at WPNAV_SPEED_UP, 0 down at WPNAV_SPEED_DN (set these two to the autopilot's).
     attitude_kp_per_s2: float = 1.44          # natural frequency 1.2 rad/s ...
     attitude_kd_per_s: float = 1.92           # ... damping 0.8
-    attitude_ki_per_s3: float = 0.3           # the drag of flying the deck's speed, the wind
+    attitude_ki_per_s3: float = 1.0           # the drag of flying the deck's speed, the wind (real SITL, ship at 1 m/s
+                                              # on its 12 m circle: touchdown 0.096-0.097 m off, 0.110-0.132 at 0.3)
     attitude_i_max_mps2: float = 1.0
     attitude_tilt_max_rad: float = math.radians(12.0)
     attitude_speed_up_mps: float = 2.5        # WPNAV_SPEED_UP (ArduCopter's default, cm/s / 100)
