@@ -311,6 +311,26 @@ def test_the_companion_tracks_through_a_lossy_delayed_link_with_garbage_and_drop
         rig.close()
 
 
+def test_over_the_wire_an_ekf_lost_while_tracking_lands_on_the_deck_on_attitude_targets_in_guided_nogps():
+    # The service, its link and the mock's server: SET_ATTITUDE_TARGET streamed, the mode asked and kept.
+    rig = Rig()
+    try:
+        take_off(rig)
+        rig.wait_for(lambda: rig.service.supervisor.pipeline.mission.m.ready_to_land, 10.0, "ready to land")
+        rig.world.faults = SensorFaultModel(Faults(ekf=EkfFaults(unhealthy=(0.0, 60.0), drift_mps=0.5)), seed=1,
+                                            origin_s=rig.world.t)
+        rig.wait_for(lambda: rig.autopilot.mode.name == "GUIDED_NOGPS", 3.0, "GUIDED_NOGPS")
+        rig.wait_for(lambda: rig.autopilot._guided.kind == "angle" and rig.autopilot.last_setpoint_t is not None
+                     and rig.world.t - rig.autopilot.last_setpoint_t < 0.2, 2.0, "attitude targets streaming")
+        rig.wait_for(lambda: not rig.autopilot.armed, 40.0, "touchdown and disarm")
+        touchdown = rig.world.touchdowns[-1]
+        assert touchdown.on_deck and not touchdown.crashed and rig.world.contact == "deck"
+        assert rig.autopilot.mode.name == "GUIDED_NOGPS" and not rig.autopilot.failsafes   # no failsafe acted
+        assert rig.service.supervisor.pipeline.state.value == "LANDED"
+    finally:
+        rig.close()
+
+
 def test_a_link_outage_in_flight_stops_commanding_then_the_link_returns_and_it_tracks_again():
     # The radio out of range for 8 s at t = 30 s; the flight is tracking by then (it is at about t = 10 s).
     # 8 s: longer than the heartbeat timeout (5 s), which a shorter outage does not reach by design.
