@@ -325,6 +325,10 @@ def test_over_the_wire_an_ekf_lost_while_tracking_lands_on_the_deck_on_attitude_
         rig.wait_for(lambda: not rig.autopilot.armed, 40.0, "touchdown and disarm")
         touchdown = rig.world.touchdowns[-1]
         assert touchdown.on_deck and not touchdown.crashed and rig.world.contact == "deck"
+        # Disarmed soon after the contact: the land detector's 1.75 s and the disarm, not the 8 s that a contact
+        # judged on the EKF's stale speeds took (LOCAL_POSITION_NED stops 8 s after the position went, as on the
+        # real SITL).
+        assert rig.world.t - touchdown.t < 4.0
         assert rig.autopilot.mode.name == "GUIDED_NOGPS" and not rig.autopilot.failsafes   # no failsafe acted
         assert rig.service.supervisor.pipeline.state.value == "LANDED"
     finally:
@@ -348,3 +352,16 @@ def test_a_link_outage_in_flight_stops_commanding_then_the_link_returns_and_it_t
         rig.wait_for(lambda: deck_offset_m(rig) < 0.5, 20.0, "following the deck again")
     finally:
         rig.close()
+
+
+def test_an_ekf_without_a_position_for_8_s_stops_aiding_and_its_local_position_stops_coming():
+    # Real SITL, GPS off: the horizontal position flags went 7.2 s after the GPS, "EKF3 IMU0 stopped aiding" and the
+    # last LOCAL_POSITION_NED came 7.9 s after the flags.
+    world = stationary_world(Faults(ekf=EkfFaults(gps_losses=(1.0, 30.0))))
+    aiding_until = None
+    while world.t < 1.0 + 7.2 + 9.0:
+        world.step(1 / 120, VehicleCommand(), False)
+        e = world.sensors.ekf
+        if e is not None and not e.position_ok and aiding_until is None and not e.aiding:
+            aiding_until = world.t
+    assert aiding_until == pytest.approx(1.0 + 7.2 + 8.0, abs=0.05)

@@ -116,7 +116,7 @@ class TelemetryLink:
         if self._due(0, t) and s.attitude is not None:
             a = s.attitude
             h.attitudes.add(Attitude(t, a.roll, a.pitch, a.yaw, (a.rollspeed, a.pitchspeed, a.yawspeed)))
-        if self._due(1, t) and s.ekf is not None:
+        if self._due(1, t) and s.ekf is not None and s.ekf.aiding:   # as the server publishes LOCAL_POSITION_NED
             h.positions.add(LocalPosition(t, s.ekf.p_local, s.ekf.v_local))
             if self.profile.height_from_relative_alt:          # GLOBAL_POSITION_INT, as often
                 h.relative_alt = (t, self.autopilot.relative_alt_m())

@@ -36,6 +36,9 @@ class SensorConfig:
     ekf_pos_noise_m: float = 0.03
     ekf_vel_noise_mps: float = 0.05
     ekf_drift_m_per_sqrt_s: float = 0.005   # random walk of the EKF's position error
+    ekf_aiding_timeout_s: float = 8.0       # without a horizontal position this long, the EKF stops aiding and no
+                                            # local position is published (real SITL, GPS off: "EKF3 IMU0 stopped
+                                            # aiding" and the last LOCAL_POSITION_NED 7.9 s after the flags went)
     battery_capacity_mah: float = 5000.0
     battery_cells: int = 3
     current_flying_a: float = 12.0
@@ -77,6 +80,7 @@ class EkfReading:
     v_local: tuple[float, float, float]
     position_ok: bool = True        # EKF_STATUS_REPORT's horizontal position flags
     variance: float = 0.05          # its variances, scaled as ArduPilot's (FS_EKF_THRESH 0.8 by default)
+    aiding: bool = True             # False: stopped aiding, no local position published (SensorConfig)
 
 
 EKF_HEALTHY_VARIANCE = 0.05
@@ -120,6 +124,7 @@ class Sensors:
     battery: BatteryReading | None = None
     faults: SensorFaultModel | None = None
     _ekf_drift: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _position_lost_since: float | None = None
     _consumed_mah: float = 0.0
     _next_range_t: float = 0.0
     _next_imu_t: float = 0.0
@@ -180,8 +185,13 @@ class Sensors:
             p = p + self.faults.ekf_error_m(t, period)
             healthy = not self.faults.ekf_unhealthy(t)
             position_ok = healthy and not self.faults.ekf_position_lost(t)
+        if position_ok:
+            self._position_lost_since = None
+        elif self._position_lost_since is None:
+            self._position_lost_since = t
+        aiding = self._position_lost_since is None or t - self._position_lost_since < c.ekf_aiding_timeout_s
         self.ekf = EkfReading(t, tuple(p), tuple(vel), position_ok,
-                              EKF_HEALTHY_VARIANCE if healthy else self.faults.ekf.variance)
+                              EKF_HEALTHY_VARIANCE if healthy else self.faults.ekf.variance, aiding)
 
     def _battery(self, t: float, current_a: float) -> BatteryReading:
         c = self.config

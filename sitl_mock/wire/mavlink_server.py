@@ -806,7 +806,7 @@ class MavlinkServer:
 
     def _local_position(self, client: _Client, fresh_only: bool):
         e = self.autopilot.world.sensors.ekf
-        if e is None:
+        if e is None or not e.aiding:
             return None
         return self._mav.local_position_ned_encode(self._time_boot_ms, *e.p_local, *e.v_local)
 
