@@ -198,8 +198,9 @@ class Service:
         return None
 
     async def _check_parameters(self, link: MavlinkLink) -> None:
-        """Read the parameters the profile names (PX4's failsafes) and warn, loudly, about settings that end
-        in RTL when the companion stops: a handover to a hold cannot happen after a crash or a kill -9."""
+        """Read the parameters the profile names and warn, loudly, about settings that end badly: PX4's that end
+        in RTL when the companion stops (a handover to a hold cannot happen after a crash or a kill -9),
+        ArduCopter's climb-rate scale of attitude targets when it differs from the companion's."""
         values = {}
         for name in link.profile.preflight_params:
             try:
@@ -208,7 +209,7 @@ class Service:
                 log.warning("parameter %s not read: %s", name, exc)
         if values:
             log.info("autopilot parameters: %s", ", ".join(f"{k} {v:g}" for k, v in values.items()))
-        for problem in link.profile.parameter_problems(values):
+        for problem in link.profile.parameter_problems(values, self.config.control):
             log.warning("autopilot setting: %s", problem)
             self._say("WARNING", problem)
 

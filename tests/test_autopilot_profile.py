@@ -93,6 +93,18 @@ def test_failsafe_settings_that_end_in_rtl_are_reported():
     assert ARDUPILOT.parameter_problems({"COM_OBL_RC_ACT": 3.0}) == []
 
 
+def test_an_arducopter_climb_rate_scale_other_than_the_attitude_laws_is_reported():
+    # GUIDED_NOGPS scales an attitude target's thrust by WPNAV_SPEED_UP and _DN (ArduCopter's 250 and 150 cm/s).
+    assert ARDUCOPTER_PARAMS == ARDUPILOT.preflight_params
+    assert ARDUPILOT.parameter_problems({"WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 150.0}, ControlConfig()) == []
+    (problem,) = ARDUPILOT.parameter_problems({"WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 300.0}, ControlConfig())
+    assert problem.startswith("WPNAV_SPEED_DN 300 cm/s") and "control.attitude_speed_down_mps: 3" in problem
+    assert ARDUPILOT.parameter_problems({"WPNAV_SPEED_DN": 300.0}) == []          # no control config: nothing to say
+
+
+ARDUCOPTER_PARAMS = ("WPNAV_SPEED_UP", "WPNAV_SPEED_DN")
+
+
 def test_integer_parameters_are_bit_packed_on_px4_and_cast_on_ardupilot():
     packed = struct.unpack("<f", struct.pack("<i", 5))[0]
     assert decode_param(packed, mavutil.mavlink.MAV_PARAM_TYPE_INT32, bit_packed=True) == 5.0

@@ -535,6 +535,21 @@ def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_beco
     run(scenario())
 
 
+def test_the_mock_answers_arducopters_climb_rate_parameters_and_is_silent_about_others(mock):
+    async def scenario():
+        link = await connected(mock)
+        link.ack_timeout_s = 0.2
+        try:
+            assert await link.read_param("WPNAV_SPEED_UP") == 250.0
+            assert await link.read_param("WPNAV_SPEED_DN") == 150.0
+            with pytest.raises(CommandTimeout):
+                await link.read_param("NOT_A_PARAM")
+        finally:
+            link.close()
+
+    run(scenario())
+
+
 def test_an_attitude_target_over_the_wire_flies_guided_nogps_and_a_stale_one_levels_with_no_climb(mock):
     async def scenario():
         link = await streaming(mock)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from companion.core.control import ControlConfig
 from companion.core.requests import Arm, AutopilotRequest, SetMode, Takeoff
 
 # MAV_AUTOPILOT values of the HEARTBEAT's autopilot field.
@@ -143,8 +144,9 @@ class AutopilotProfile:
         """After the touchdown: whether the companion asks to disarm now (not racing the autopilot's own)."""
         return on_ground_for_s >= self.disarm_wait_s
 
-    def parameter_problems(self, values: dict[str, float]) -> list[str]:
-        """What the read parameters mean for a companion that can crash: settings that end badly."""
+    def parameter_problems(self, values: dict[str, float], control: ControlConfig | None = None) -> list[str]:
+        """What the read parameters mean for a companion that can crash, or that flies with `control`: settings
+        that end badly."""
         return []
 
 
@@ -155,6 +157,7 @@ class ArduPilotProfile(AutopilotProfile):
     control_mode: str = "GUIDED"
     anchors_position: bool = True
     attitude_mode: str | None = "GUIDED_NOGPS"
+    preflight_params: tuple[str, ...] = ("WPNAV_SPEED_UP", "WPNAV_SPEED_DN")
 
     def mode_name(self, custom_mode: int) -> str:
         for name, number in ARDUCOPTER_MODES.items():
@@ -173,6 +176,22 @@ class ArduPilotProfile(AutopilotProfile):
 
     def hold_mode(self, setting: str) -> str:
         return setting
+
+    def parameter_problems(self, values: dict[str, float], control: ControlConfig | None = None) -> list[str]:
+        """GUIDED_NOGPS reads an attitude target's thrust as a climb rate scaled by WPNAV_SPEED_UP and _DN: the
+        companion's scale (control.attitude_speed_*) must be the same, or an EKF-lost landing descends at
+        another rate than its law's (twice as fast with WPNAV_SPEED_DN 300)."""
+        problems = []
+        for name, key in (("WPNAV_SPEED_UP", "attitude_speed_up_mps"), ("WPNAV_SPEED_DN", "attitude_speed_down_mps")):
+            value = values.get(name)
+            if value is None or control is None:
+                continue
+            ours = getattr(control, key)
+            if abs(value / 100.0 - ours) > 0.01:
+                problems.append(f"{name} {value:g} cm/s: attitude targets would climb or descend at "
+                                f"{value / 100.0 / ours:.2g} times the landing law's rates "
+                                f"(set control.{key}: {value / 100.0:g})")
+        return problems
 
     def take_off(self, mode, armed, landed_state, altitude_m):
         if mode != self.control_mode:
@@ -231,7 +250,7 @@ class Px4Profile(AutopilotProfile):
     def let_go(self, mode: str, armed: bool) -> AutopilotRequest | None:
         return SetMode(self.hold) if self.in_control(mode) else None
 
-    def parameter_problems(self, values: dict[str, float]) -> list[str]:
+    def parameter_problems(self, values: dict[str, float], control: ControlConfig | None = None) -> list[str]:
         problems = []
         action = values.get("COM_OBL_RC_ACT")
         if action is not None:

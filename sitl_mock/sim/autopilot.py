@@ -166,6 +166,12 @@ class AutopilotConfig:
     fs_ekf_action: int = 1               # FS_EKF_ACTION: 1 LAND (the default), 2 ALT_HOLD (not modelled: LAND)
     land_pause_s: float = 4.0            # LAND_WITH_DELAY_MS: a failsafe's LAND waits this long before descending
 
+    def params(self) -> dict[str, float]:
+        """What PARAM_REQUEST_READ answers, in ArduCopter's names and units."""
+        return {"WPNAV_SPEED_UP": self.rtl_climb_mps * 100.0, "WPNAV_SPEED_DN": self.land_speed_high_mps * 100.0,
+                "LAND_SPEED": self.land_speed_mps * 100.0, "FS_EKF_THRESH": self.fs_ekf_thresh,
+                "FS_EKF_ACTION": float(self.fs_ekf_action), "GUID_TIMEOUT": self.guided_timeout_s}
+
 
 EKF_CHECK_PERIOD_S = 0.1                 # ekf_check runs at 10 Hz
 EKF_CHECK_ITERATIONS_MAX = 10            # ... and 10 bad checks in a row (1 s) trigger the failsafe

@@ -367,6 +367,7 @@ class MavlinkServer:
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
         }
         self._commands = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -710,6 +711,22 @@ class MavlinkServer:
             self.autopilot.set_attitude_target(None)
             return
         self.autopilot.set_attitude_target(AttitudeTarget(*_quaternion_to_euler(msg.q), msg.thrust))
+
+    def _on_param_request_read(self, client: _Client, msg) -> None:
+        """The parameters the model has (its config's `params`)."""
+        params = self.autopilot.config.params()
+        names = list(params)
+        name = msg.param_id if msg.param_index < 0 else (names[msg.param_index] if msg.param_index < len(names)
+                                                         else None)
+        if name not in params:
+            return                                     # ArduPilot and PX4 stay silent about one they do not have
+        value, kind = self._param_on_wire(name, params[name])
+        self._send(client, self._mav.param_value_encode(name.encode("ascii"), value, kind, len(names),
+                                                        names.index(name)))
+
+    def _param_on_wire(self, name: str, value: float) -> tuple[float, int]:
+        """PARAM_VALUE's value and type: ArduPilot sends its parameters as REAL32."""
+        return value, mavlink.MAV_PARAM_TYPE_REAL32
 
     def _on_request_data_stream(self, client: _Client, msg) -> None:
         if msg.start_stop not in (0, 1):

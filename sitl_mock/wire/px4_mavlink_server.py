@@ -45,7 +45,6 @@ class Px4MavlinkServer(MavlinkServer):
                  origin: GeoOrigin = GeoOrigin(), signing_key: bytes | None = None,
                  link_faults: LinkFaultModel | None = None):
         super().__init__(autopilot, endpoints, origin, signing_key, link_faults)
-        self._handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
         self._commands[mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH] = \
             lambda client, cmd: self.autopilot.command(SetMode(Px4Mode.AUTO_RTL))
         self._commands[mavlink.MAV_CMD_NAV_LOITER_UNLIM] = \
@@ -72,16 +71,8 @@ class Px4MavlinkServer(MavlinkServer):
         home_amsl_m = self.origin.to_global(*self.autopilot.home_local)[2] / 1000.0
         return self.autopilot.command(Takeoff(cmd.z - home_amsl_m))
 
-    def _on_param_request_read(self, client, msg) -> None:
-        params = self.autopilot.config.params()
-        names = list(params)
-        name = msg.param_id if msg.param_index < 0 else (names[msg.param_index] if msg.param_index < len(names)
-                                                         else None)
-        if name not in params:
-            return                                     # PX4 stays silent about a parameter it does not have
-        value, kind = pack_param(name, params[name])
-        self._send(client, self._mav.param_value_encode(name.encode("ascii"), value, kind, len(names),
-                                                        names.index(name)))
+    def _param_on_wire(self, name: str, value: float) -> tuple[float, int]:
+        return pack_param(name, value)                 # integers bit-packed, as PX4 does
 
     def _heartbeat(self, client, fresh_only: bool):
         ap = self.autopilot
