@@ -162,12 +162,12 @@ def test_an_unhealthy_ekf_reports_no_horizontal_position_and_the_companion_calls
     world = stationary_world(Faults(ekf=EkfFaults(unhealthy=(1.0, 1.0), variance=1.5)))
     sample_for(world, 0.5)
     healthy = world.sensors.ekf
-    assert healthy.position_ok and EkfStatus(0.0, ekf_status_flags(healthy), healthy.variance).problem is None
+    assert healthy.position_ok and EkfStatus.uniform(0.0, ekf_status_flags(healthy), healthy.variance).problem is None
     sample_for(world, 1.0)
     sick = world.sensors.ekf
     assert not sick.position_ok and sick.variance == 1.5
-    problem = EkfStatus(0.0, ekf_status_flags(sick), sick.variance).problem
-    assert problem is not None and "variance at failsafe level" in problem
+    problem = EkfStatus.uniform(0.0, ekf_status_flags(sick), sick.variance).problem
+    assert problem is not None and "variances at failsafe level" in problem
     sample_for(world, 1.0)
     assert world.sensors.ekf.position_ok
 

@@ -413,7 +413,21 @@ def test_request_streams_brings_attitude_local_position_and_rangefinder(mock):
     (0x3FF | mavlink.EKF_UNINITIALIZED, 0.1, False),
 ])
 def test_ekf_health_needs_position_flags_and_variances_below_the_failsafe(flags, variance, healthy):
-    assert EkfStatus(0.0, flags, variance).healthy is healthy
+    assert EkfStatus.uniform(0.0, flags, variance).healthy is healthy
+
+
+@pytest.mark.parametrize("velocity, position, compass, over", [
+    (0.1, 0.1, 0.9, False),          # the compass alone (a steel deck): no failsafe in ArduCopter, no landing here
+    (0.1, 0.9, 0.1, False),          # the position alone
+    (0.9, 0.9, 0.1, True),           # position and velocity
+    (0.1, 0.9, 0.9, True),           # position and compass
+    (0.9, 0.1, 0.9, True),           # two of the three
+    (1.7, 0.1, 0.1, True),           # the velocity over twice FS_EKF_THRESH
+    (1.5, 0.1, 0.1, False),
+])
+def test_ekf_variances_count_as_arducopters_ekf_check_counts_them(velocity, position, compass, over):
+    status = EkfStatus(0.0, 0x37F, velocity, position, compass)
+    assert status.over_threshold is over and status.healthy is not over
 
 
 @pytest.mark.parametrize("speedup", [1.0, SPEEDUP])

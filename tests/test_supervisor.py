@@ -152,7 +152,7 @@ def test_on_attitude_targets_guided_nogps_is_the_companions_and_a_camera_hold_la
     s.start(0.0, air())
     s.pipeline.mission.state = State.TRACKING                 # tracking the deck (last seen just now)
     s.pipeline.mission.m.last_seen_t, s.pipeline.mission.m.ready_to_land = 0.0, True
-    lost = dict(ekf_problem="EKF not healthy (flags 0x1a7, variance at failsafe level)")
+    lost = dict(ekf_problem="EKF not healthy (flags 0x1a7, variances at failsafe level)")
     d = s.step(inputs(DT, air(), **lost))
     assert d.state == State.LANDING and SetMode("GUIDED_NOGPS") in d.requests
     assert d.in_control and d.setpoint is None and d.attitude is not None

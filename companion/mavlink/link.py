@@ -157,8 +157,8 @@ class CommandTimeout(LinkError):
     """A command got no COMMAND_ACK after all its attempts."""
 
 
-# ArduCopter's EKF failsafe counts every check with its variances at or above FS_EKF_THRESH (0.8 by default,
-# ekf_check.cpp) and lands after 1 s of them: the companion calls the EKF lost from there on.
+# ArduCopter's EKF failsafe counts every check with its variances over FS_EKF_THRESH (0.8 by default) or no position,
+# and lands after 1 s of them (ekf_check.cpp): the companion calls the EKF lost from there on.
 EKF_FAILSAFE_VARIANCE = 0.8
 
 
@@ -166,20 +166,36 @@ EKF_FAILSAFE_VARIANCE = 0.8
 class EkfStatus:
     t: float | None
     flags: int                                    # EKF_STATUS_FLAGS
-    worst_variance: float                         # the largest of its variances (ArduPilot's scale: see below)
+    velocity_variance: float                      # EKF_STATUS_REPORT's, on ArduPilot's scale (1: at its gate)
+    position_variance: float                      # horizontal
+    compass_variance: float
+
+    @classmethod
+    def uniform(cls, t: float | None, flags: int, variance: float) -> EkfStatus:
+        """One variance for all three (a model's single number)."""
+        return cls(t, flags, variance, variance, variance)
+
+    @property
+    def over_threshold(self) -> bool:
+        """ekf_check.cpp's ekf_over_threshold at FS_EKF_THRESH 0.8: two of compass, velocity and position over it,
+        or the velocity over twice it. The height's variance is not in it: a compass or a barometer alone upset
+        (a steel deck, a gust on the static port) is no failsafe, and no reason to land."""
+        limit = EKF_FAILSAFE_VARIANCE
+        count = (self.compass_variance >= limit) + (2 if self.velocity_variance >= 2 * limit
+                                                    else self.velocity_variance >= limit)
+        return (self.position_variance >= limit and count >= 1) or count >= 2
 
     @property
     def healthy(self) -> bool:
         return (self.flags & EKF_NEEDED_FLAGS == EKF_NEEDED_FLAGS and not self.flags & mavlink.EKF_UNINITIALIZED
-                and self.worst_variance < EKF_FAILSAFE_VARIANCE)
+                and not self.over_threshold)
 
     @property
     def problem(self) -> str | None:
         """Why the EKF is not healthy, as the supervisor's Health carries it; None if it is."""
         if self.healthy:
             return None
-        return (f"EKF not healthy (flags {self.flags:#x}"
-                f"{', variance at failsafe level' if self.worst_variance >= EKF_FAILSAFE_VARIANCE else ''})")
+        return f"EKF not healthy (flags {self.flags:#x}{', variances at failsafe level' if self.over_threshold else ''})"
 
 
 @dataclass(frozen=True)
@@ -735,7 +751,8 @@ class MavlinkLink:
         if not _finite(*variances):
             self.bad_input.note("bad_values", msg.get_type())
             return
-        self.ekf = EkfStatus(self.timeline.at(mono), msg.flags, max(variances))
+        self.ekf = EkfStatus(self.timeline.at(mono), msg.flags, msg.velocity_variance, msg.pos_horiz_variance,
+                             msg.compass_variance)
 
     def _on_gps_raw_int(self, msg, mono: float) -> None:
         self.gps = GpsStatus(self.timeline.at(mono), int(msg.fix_type))

@@ -146,7 +146,7 @@ class TelemetryLink:
             range_age_s=abs(t - rng.t) if rng is not None else math.inf,
             range_min_m=rng.min_m if rng is not None else 0.0,
             frame_age_s=frame_age_s,
-            ekf_problem=EkfStatus(t, ekf_status_flags(ekf), ekf.variance).problem if ekf is not None else None,
+            ekf_problem=EkfStatus.uniform(t, ekf_status_flags(ekf), ekf.variance).problem if ekf is not None else None,
             gps_problem=GpsStatus(t, gps_fix(self.autopilot.world.faults, t)[0]).problem,
             battery_pct=float(battery.remaining_pct) if battery is not None else None,
         )
