@@ -122,6 +122,16 @@ def test_an_ekf_lost_in_the_air_flies_attitude_in_guided_nogps_and_lands_at_once
     assert out.state == State.LANDED and not out.attitude and not m.attitude
 
 
+def test_on_attitude_targets_the_deck_lost_at_the_ceiling_hands_over_to_land_and_asks_for_nothing_else():
+    m = mission(ekf_loss_attitude_landing=True)
+    m.step(inputs(0.1, ekf_lost=True))                                       # attitude flight, landing
+    lost = dict(mode="GUIDED_NOGPS", ekf_lost=True, seen=False, measured_error_m=None)
+    assert m.step(inputs(1.0, **lost)).state == State.RELOCALIZING
+    out = m.step(inputs(20.0, height_m=10.0, range_m=10.0, **lost))          # at the ceiling, nothing seen
+    assert list(out.requests) == [SetMode("LAND")] and out.attitude
+    assert m.step(inputs(21.5, height_m=10.0, range_m=10.0, **{**lost, "mode": "LAND"})).requests == ()
+
+
 def test_an_ekf_lost_while_taking_off_or_on_an_autopilot_without_an_attitude_mode_is_left_to_its_failsafe():
     m = Mission(MissionConfig(ekf_loss_attitude_landing=True), CONTROL, State.TAKING_OFF)
     assert not m.step(inputs(0.1, ekf_lost=True, height_m=2.0, alt_above_home_m=2.0)).attitude

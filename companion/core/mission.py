@@ -320,7 +320,7 @@ class Mission:
         if self._attitude_rule(x) and not m.attitude and x.armed and self.state in (State.TRACKING, State.LANDING):
             m.attitude = True
             events.append(AttitudeFlight(self.profile.attitude_mode))
-        if m.attitude and self.state != State.LANDED and x.mode != self.profile.attitude_mode:
+        if m.attitude and not m.lost and self.state != State.LANDED and x.mode != self.profile.attitude_mode:
             requests.append(self._request(x.t, SetMode(self.profile.attitude_mode)))
         lost_for = math.inf if m.last_seen_t is None else x.t - m.last_seen_t
         at_height = x.height_m is not None and abs(x.height_m - self.control.tracking_height_m) < c.tracking_height_tol_m
@@ -388,9 +388,10 @@ class Mission:
                 if ceiling and not m.lost:
                     m.lost = True
                     events.append(PlatformLost())
-                if m.lost and m.attitude:
+                land = self.profile.hold_mode("LAND")
+                if m.lost and m.attitude and x.mode != land:
                     # No deck and no position: nothing to hold on to, so the autopilot's LAND (without a position).
-                    requests.append(self._request(x.t, SetMode(self.profile.hold_mode("LAND"))))
+                    requests.append(self._request(x.t, SetMode(land)))
                 # A deck lost at speed runs out of the view of a UAV that stops: the climb follows its estimate
                 # for a while (dead reckoning), which keeps it below the camera for a short loss.
                 follow = (not m.lost and m.last_seen_t is not None and x.v_platform_world is not None
