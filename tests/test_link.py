@@ -71,6 +71,13 @@ async def streaming(runner: Runner) -> MavlinkLink:
     return link
 
 
+async def taken_off(link: MavlinkLink, altitude_m: float) -> None:
+    """GUIDED, armed, NAV_TAKEOFF, each accepted; then the climb to within 0.2 m of altitude_m."""
+    for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(altitude_m)):
+        assert (await step).accepted
+    await until(lambda: link.local_position.p_ned[2] < -(altitude_m - 0.2), f"the climb to {altitude_m:g} m")
+
+
 async def sim_seconds(link: MavlinkLink, duration_s: float) -> None:
     """Wait duration_s of simulated time, read from LOCAL_POSITION_NED's timestamps."""
     t_end = link.local_position.t + duration_s
@@ -529,9 +536,7 @@ def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_beco
     async def scenario():
         link = await streaming(mock)
         try:
-            for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(2.0)):
-                assert (await step).accepted
-            await until(lambda: link.local_position.p_ned[2] < -1.8, "the climb to 2 m")
+            await taken_off(link, 2.0)
             link.send_velocity_level(0.0, 0.0, 0.0, anchor=Anchor())
             link.stream_setpoints(rate_hz=20.0, hold_s=0.5)
             await sim_seconds(link, 0.2)
@@ -568,9 +573,7 @@ def test_an_attitude_target_over_the_wire_flies_guided_nogps_and_a_stale_one_lev
     async def scenario():
         link = await streaming(mock)
         try:
-            for step in (link.set_mode("GUIDED"), link.arm(), link.takeoff(3.0)):
-                assert (await step).accepted
-            await until(lambda: link.local_position.p_ned[2] < -2.8, "the climb to 3 m")
+            await taken_off(link, 3.0)
             assert (await link.set_mode("GUIDED_NOGPS")).accepted
             yaw = link.attitude.yaw
             link.send_attitude(AttitudeSetpoint(math.radians(4.0), math.radians(-2.0), yaw, 0.4))

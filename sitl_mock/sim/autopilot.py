@@ -530,10 +530,7 @@ class Autopilot:
             v[2] = -min(c.takeoff_climb_mps, max(0.0, -dz * c.pos_gain_per_s)) if dz < 0 else 0.0
             return v, 0.0, None
         self._pending = None
-        timed_out = g.kind in ("vel", "posvel") and self.t - g.stamp > c.guided_timeout_s
-        if timed_out and not self._guided_timed_out:
-            self.failsafes.append((self.t, "GUID_TIMEOUT: stopped"))
-        self._guided_timed_out = timed_out
+        timed_out = self._guided_timeout(g.kind in ("vel", "posvel"), "GUID_TIMEOUT: stopped")
         p_sp = None
         if timed_out:
             v = np.zeros(3)            # GUID_TIMEOUT: the velocity target is zeroed
@@ -559,15 +556,20 @@ class Autopilot:
             yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
         return v, yaw_rate, p_sp
 
+    def _guided_timeout(self, applies: bool, name: str) -> bool:
+        """Whether GUIDED's last target is older than GUID_TIMEOUT (for a kind of target it applies to); recorded
+        in `failsafes` under name once per lapse."""
+        timed_out = applies and self.t - self._guided.stamp > self.config.guided_timeout_s
+        if timed_out and not self._guided_timed_out:
+            self.failsafes.append((self.t, name))
+        self._guided_timed_out = timed_out
+        return timed_out
+
     def _angle_control(self) -> tuple[np.ndarray, float, tuple[float, float]]:
         """GUIDED's angle control (angle_control_run): the climb rate, a yaw rate towards the heading, the lean;
         an attitude target older than GUID_TIMEOUT is levelled with no climb."""
         c, g = self.config, self._guided
-        timed_out = self.t - g.stamp > c.guided_timeout_s
-        if timed_out and not self._guided_timed_out:
-            self.failsafes.append((self.t, "GUID_TIMEOUT: levelled"))
-        self._guided_timed_out = timed_out
-        if timed_out:
+        if self._guided_timeout(True, "GUID_TIMEOUT: levelled"):
             return np.zeros(3), 0.0, (0.0, 0.0)
         yaw_rate = c.yaw_gain_per_s * wrap_pi(g.yaw_target - self.yaw_est())
         return np.array([0.0, 0.0, -g.climb_mps]), yaw_rate, g.tilt

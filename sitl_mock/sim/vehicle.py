@@ -256,14 +256,16 @@ class _ArduCopterControl:
         self.integ = list(self.accel_target)
         self.first = True
 
-    def _shape_from(self, s: VehicleState | None) -> None:
-        """The input shaping starts from the vehicle's present motion with no desired acceleration."""
+    def _shape_from(self, s: VehicleState | None, vertical: bool = True) -> None:
+        """The input shaping starts from the vehicle's present motion with no desired acceleration (horizontally
+        only, vertical False)."""
         p = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.p_world)
         v = (0.0, 0.0, 0.0) if s is None else tuple(float(x) for x in s.v_world)
         self.pos_des = [p[0], p[1]]
         self.vel_des = [v[0], v[1]]
         self.acc_des = [0.0, 0.0]
-        self.vz_des, self.az_des = v[2], 0.0
+        if vertical:
+            self.vz_des, self.az_des = v[2], 0.0
 
     def step(self, dt: float, v_sp: np.ndarray, s: VehicleState, wind_world: np.ndarray,
              takeoff: bool = False, p_sp: tuple[float, float, float, float] | None = None,
@@ -276,9 +278,7 @@ class _ArduCopterControl:
         if tilt_sp is None:
             demand = self._velocity_control(dt, v_sp, s, takeoff, p_sp)
         else:
-            vz_des, az_des = self.vz_des, self.az_des      # the climb's shaping goes on
-            self._shape_from(s)
-            self.vz_des, self.az_des = vz_des, az_des
+            self._shape_from(s, vertical=False)             # the climb's shaping goes on
             self.integ, self.first, self.taking_off = [0.0, 0.0], True, False
             demand = _limit_length(*_tilt_to_world_accel(tilt_sp, s.yaw), self.lean_accel_max)
             self.accel_target = demand
