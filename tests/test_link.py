@@ -542,9 +542,11 @@ def test_an_anchored_setpoint_holds_the_vehicle_where_it_is_and_a_stale_one_beco
             await sim_seconds(link, 0.2)
             guided = mock.autopilot._guided          # what the mock autopilot made of the wire message
             assert guided.kind == "posvel"
-            # BODY_NED offset 0: the target is where the vehicle was as each setpoint arrived.
+            # BODY_NED offset 0: the target is where the vehicle was as each setpoint arrived. Both are EKF samples
+            # (white noise of ekf_pos_noise_m on each axis): their horizontal distance is Rayleigh with sigma
+            # sqrt(2) x 3 cm, over 0.1 m in about 6 % of runs (it failed so once); 6 sigma is beyond it in 1e-8.
             here = mock.autopilot.p_est()
-            assert np.linalg.norm(guided.p_target[:2] - here[:2]) < 0.1
+            assert np.linalg.norm(guided.p_target[:2] - here[:2]) < 6 * math.sqrt(2) * SensorConfig().ekf_pos_noise_m
             await sim_seconds(link, 0.8)             # past hold_s: the stream sends a velocity-only stop
             assert mock.autopilot._guided.kind == "vel"
             link.stop_streaming()
