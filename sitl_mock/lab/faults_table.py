@@ -1,7 +1,9 @@
-"""`python -m sitl_mock.lab.faults_table`: inject each sensor and air fault, at two sizes, in each state that
-matters, and write what happened into docs/faults.md.
+"""`python -m sitl_mock.lab.faults_table`: inject each fault of the link, the camera, the sensors and the air,
+at two sizes, in each state that matters, and write what happened into docs/faults.md.
 
-Every trial is one lockstep flight (sitl_mock.lab.harness: the real Supervisor against the world and
+The link's and the camera's faults are flown over the wire (faults_wire.py: the companion's service and the
+mock over TCP MAVLink and the frame stream, at WIRE_SPEEDUP times real time), since they act on what
+lockstep does not have; the rest in lockstep, as follows. Every lockstep trial is one flight (sitl_mock.lab.harness: the real Supervisor against the world and
 ArduCopter's model, with its EKF failsafe and GUID_TIMEOUT) from the deck, with the `sim` configuration
 (the project's default core, hold mode BRAKE) on the simulator's default world (the deck circling at
 0.5 m/s, 0.05 rad/s), one takeoff, tracking and landing cycle (the land signal 10 s after takeoff). The
@@ -40,7 +42,8 @@ from companion.core.mission import FinalDescent, State
 from sitl_mock.lab.harness import LockstepFlight
 from sitl_mock.lab.results import git_commit
 from sitl_mock.lab.campaign import machine
-from sitl_mock.sim.faults import BatteryFaults, EkfFaults, Faults, RangefinderFaults, SensorFaultModel, WindFaults
+from sitl_mock.sim.faults import (BatteryFaults, CameraFaults, EkfFaults, Faults, LinkFaults, RangefinderFaults,
+                                  SensorFaultModel, WindFaults)
 from sitl_mock.sim.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,6 +58,7 @@ FLYAWAY_M = 10.0
 DECK_INJECT_S = 0.5          # on the deck: before the first takeoff signal (CYCLE.first_takeoff_s)
 TRACKING_DELAY_S = 2.0
 RECOVERED_S = 3.0
+WIRE_SPEEDUP = 2.0           # the wire trials' simulated seconds per wall second (faults_wire.py)
 
 # Each fault at its two sizes: (what the size is, in words; the faults, windows from the injection).
 FAULTS: dict[str, dict[str, tuple[str, Faults]]] = {
@@ -96,8 +100,68 @@ FAULTS: dict[str, dict[str, tuple[str, Faults]]] = {
         "severe": ("8 m/s gust for 5 s (0.5 s rise), from a random bearing",
                    Faults(wind=WindFaults(gusts=(0.0, 5.0), gust_mps=8.0))),
     },
+    # Over the wire (faults_wire.py): the link's faults act both ways but for the delay (the autopilot's
+    # messages to the companion); the heartbeat timeout is 5 s, GUID_TIMEOUT 3 s.
+    "link loss, random": {
+        "nominal": ("20 % of messages lost each way, for 10 s", Faults(link=LinkFaults(loss_pct=20.0, end_s=10.0))),
+        "severe": ("60 % of messages lost each way, for 10 s", Faults(link=LinkFaults(loss_pct=60.0, end_s=10.0))),
+    },
+    "link loss, bursts": {
+        "nominal": ("0.5 s bursts with nothing through, one every 2 s on average, for 10 s",
+                    Faults(link=LinkFaults(burst_every_s=2.0, burst_s=0.5, end_s=10.0))),
+        "severe": ("2 s bursts with nothing through, one every 3 s on average, for 10 s",
+                   Faults(link=LinkFaults(burst_every_s=3.0, burst_s=2.0, end_s=10.0))),
+    },
+    "link delay": {
+        "nominal": ("the autopilot's messages 100-150 ms late, for 10 s",
+                    Faults(link=LinkFaults(delay_s=0.1, jitter_s=0.05, end_s=10.0))),
+        "severe": ("the autopilot's messages 300-500 ms late, for 10 s",
+                   Faults(link=LinkFaults(delay_s=0.3, jitter_s=0.2, end_s=10.0))),
+    },
+    "link outage": {
+        "nominal": ("nothing through for 3 s, then back (under the 5 s heartbeat timeout)",
+                    Faults(link=LinkFaults(outages=(0.0, 3.0)))),
+        "severe": ("nothing through for 10 s, then back (the link declared lost after 5 s)",
+                   Faults(link=LinkFaults(outages=(0.0, 10.0)))),
+    },
+    "link garbage": {
+        "nominal": ("32 random bytes twice a second between the autopilot's messages, for 10 s",
+                    Faults(link=LinkFaults(garbage_hz=2.0, garbage_bytes=32, end_s=10.0))),
+        "severe": ("512 random bytes 20 times a second between the autopilot's messages, for 10 s",
+                   Faults(link=LinkFaults(garbage_hz=20.0, garbage_bytes=512, end_s=10.0))),
+    },
+    "camera frames dropped": {
+        "nominal": ("20 % of frames lost, for 10 s", Faults(camera=CameraFaults(drop_pct=20.0, drops=(0.0, 10.0)))),
+        "severe": ("70 % of frames lost, for 10 s", Faults(camera=CameraFaults(drop_pct=70.0, drops=(0.0, 10.0)))),
+    },
+    "camera frozen": {
+        "nominal": ("the same image, newly stamped, for 1 s", Faults(camera=CameraFaults(frozen=(0.0, 1.0)))),
+        "severe": ("the same image, newly stamped, for 5 s", Faults(camera=CameraFaults(frozen=(0.0, 5.0)))),
+    },
+    "camera black": {
+        "nominal": ("black frames for 1 s", Faults(camera=CameraFaults(black=(0.0, 1.0)))),
+        "severe": ("black frames for 5 s", Faults(camera=CameraFaults(black=(0.0, 5.0)))),
+    },
+    "camera over-exposed": {
+        "nominal": ("frames 2 times brighter (clipped) for 2 s",
+                    Faults(camera=CameraFaults(overexposed=(0.0, 2.0), overexposure_gain=2.0))),
+        "severe": ("frames 6 times brighter (clipped) for 5 s",
+                   Faults(camera=CameraFaults(overexposed=(0.0, 5.0), overexposure_gain=6.0))),
+    },
+    "camera disconnects": {
+        "nominal": ("the frame stream dropped once (the companion reconnects)",
+                    Faults(camera=CameraFaults(disconnects=(0.0,)))),
+        "severe": ("the frame stream dropped 5 times, 1 s apart",
+                   Faults(camera=CameraFaults(disconnects=(0.0, 1.0, 2.0, 3.0, 4.0)))),
+    },
 }
 STATES = ("tracking", "landing", "final descent", "on the deck")
+
+
+def over_the_wire(fault: str) -> bool:
+    """The link's and the camera's faults act only over the wire (faults_wire.py)."""
+    faults = FAULTS[fault]["nominal"][1]
+    return faults.link.active or faults.camera.active
 
 
 @dataclass(frozen=True)
@@ -171,10 +235,15 @@ def fly_to_injection(state: str, seed: int, config: CompanionConfig | None = Non
 
 
 def run_trial(trial: Trial, single_thread: bool = False, config: CompanionConfig | None = None) -> TrialResult:
+    """One trial, in lockstep or over the wire (`over_the_wire`); config: the companion's, if not the table's."""
     if single_thread:
         import cv2
 
         cv2.setNumThreads(1)
+    if over_the_wire(trial.fault):
+        from sitl_mock.lab.faults_wire import run_wire_trial      # it imports this module
+
+        return run_wire_trial(trial, config)
     wall0 = time.perf_counter()
     return inject_and_fly(fly_to_injection(trial.state, trial.seed, config), trial, wall0)
 
@@ -206,36 +275,58 @@ def inject_and_fly(injection: _Injection, trial: Trial, wall0: float) -> TrialRe
     faults = _faults_for(trial)
     world.faults = SensorFaultModel(faults, trial.seed, origin_s=injected_t)
     fault_end = injected_t + _duration_s(faults)
-    touchdowns_before, failsafes_before = injection.touchdowns_before, injection.failsafes_before
-    states: list[str] = [injection.state]
-    texts: list[str] = []
-    armed_since_injection = False
-    max_distance = max_height = 0.0
+    watch = TrialWatch(injected_t, fault_end, injection.state)
     seen_decision = injection.decision
-    tracking_from: float | None = None
     try:
         while not flight.finished:
             flight.step()
             d = flight.last_decision
             if d is not seen_decision and d is not None:
                 seen_decision = d
-                if d.state.value != states[-1]:
-                    states.append(d.state.value)
-                texts.extend(t.text for t in d.texts)
-            s, deck = world.truth, world.deck_pose()
-            max_distance = max(max_distance, math.hypot(s.p_world[0] - deck.north, s.p_world[1] - deck.east))
-            max_height = max(max_height, -deck.height_m - float(s.p_world[2]))
-            armed_since_injection |= ap.armed
-            if armed_since_injection and not ap.armed and world.t - injected_t > 1.0:
-                break
-            tracking = sup.in_control and flight.state == State.TRACKING and world.t >= fault_end
-            tracking_from = (tracking_from if tracking_from is not None else world.t) if tracking else None
-            if tracking_from is not None and world.t - tracking_from >= RECOVERED_S and "LANDING" in states:
+                watch.note(d.state.value, [t.text for t in d.texts])
+            if watch.done(world, ap, sup.in_control, flight.state):
                 break
     finally:
         flight.close()
-    touchdowns = world.touchdowns[touchdowns_before:]
-    failsafes = ap.failsafes[failsafes_before:]
+    return judge(trial, injected_t, world, ap, sup.in_control, hold, world.touchdowns[injection.touchdowns_before:],
+                 ap.failsafes[injection.failsafes_before:], _companion_summary(watch.states, watch.texts, hold),
+                 watch.max_distance, watch.max_height, time.perf_counter() - wall0)
+
+
+class TrialWatch:
+    """What a trial follows from its injection on, step by step: the companion's states and texts, the
+    largest distance from the deck and height above it, and whether the trial is over (the docstring's rules)."""
+
+    def __init__(self, injected_t: float, fault_end: float, state: str):
+        self.injected_t, self.fault_end = injected_t, fault_end
+        self.states: list[str] = [state]
+        self.texts: list[str] = []
+        self.max_distance = self.max_height = 0.0
+        self._armed = False
+        self._tracking_from: float | None = None
+
+    def note(self, state: str, texts: list[str]) -> None:
+        if state != self.states[-1]:
+            self.states.append(state)
+        self.texts.extend(texts)
+
+    def done(self, world, ap, in_control: bool, state: State) -> bool:
+        s, deck = world.truth, world.deck_pose()
+        self.max_distance = max(self.max_distance, math.hypot(s.p_world[0] - deck.north, s.p_world[1] - deck.east))
+        self.max_height = max(self.max_height, -deck.height_m - float(s.p_world[2]))
+        self._armed |= ap.armed
+        if self._armed and not ap.armed and world.t - self.injected_t > 1.0:
+            return True
+        tracking = in_control and state == State.TRACKING and world.t >= self.fault_end
+        self._tracking_from = (self._tracking_from if self._tracking_from is not None else world.t) if tracking \
+            else None
+        return self._tracking_from is not None and world.t - self._tracking_from >= RECOVERED_S \
+            and "LANDING" in self.states
+
+
+def judge(trial: Trial, injected_t: float, world, ap, in_control: bool, hold: str, touchdowns, failsafes,
+          companion: str, max_distance: float, max_height: float, wall_s: float) -> TrialResult:
+    """A trial's verdict from the ground truth at its end (the rules in the module's docstring)."""
     why = []
     if any(not td.on_deck for td in touchdowns):
         td = next(td for td in touchdowns if not td.on_deck)
@@ -246,19 +337,24 @@ def inject_and_fly(injection: _Injection, trial: Trial, wall0: float) -> TrialRe
         why.append(f"flew away ({max_distance:.1f} m off, {max_height:.1f} m up)")
     airborne = world.contact is None and ap.armed
     failsafe_mode = bool(failsafes) and ap.mode.name == "LAND"
-    if airborne and not sup.in_control and ap.mode.name != hold and not failsafe_mode:
+    if airborne and not in_control and ap.mode.name != hold and not failsafe_mode:
         why.append(f"left airborne in {ap.mode.name}, not {hold}")
     return TrialResult(
-        trial, injected_t, not why, "; ".join(why), _companion_summary(states, texts, hold),
+        trial, injected_t, not why, "; ".join(why), companion,
         ", ".join(sorted({name for _, name in failsafes})) or "companion",
-        _outcome(world, ap, touchdowns, airborne), max_distance, max_height, world.t, time.perf_counter() - wall0)
+        _outcome(world, ap, touchdowns, airborne), max_distance, max_height, world.t, wall_s)
 
 
 def _duration_s(faults: Faults) -> float:
     """When the last window of the faults ends, from the injection."""
+    link, camera = faults.link, faults.camera
     flat = (faults.rangefinder.dropouts + faults.rangefinder.spikes + faults.ekf.unhealthy + faults.ekf.glitches
-            + faults.battery.sags + faults.wind.gusts)
-    return max((start + duration for start, duration in zip(flat[::2], flat[1::2])), default=0.0)
+            + faults.battery.sags + faults.wind.gusts + link.outages + camera.drops + camera.frozen + camera.black
+            + camera.overexposed)
+    ends = [start + duration for start, duration in zip(flat[::2], flat[1::2])] + list(camera.disconnects)
+    if link.active and math.isfinite(link.end_s):
+        ends.append(link.end_s)
+    return max(ends, default=0.0)
 
 
 def _reached(state: str, decision, t: float, tracking_since: float | None) -> bool:
@@ -298,8 +394,11 @@ def _outcome(world, ap, touchdowns, airborne: bool) -> str:
 
 
 # -- running and writing ----------------------------------------------------------------------------
-def _run_group(trials_at: list[Trial]) -> list[TrialResult]:
-    return run_group(trials_at, single_thread=True)
+def _run_work(work: list[Trial]) -> list[TrialResult]:
+    """One piece of a run: a wire trial alone, or the lockstep trials of one state and seed."""
+    if over_the_wire(work[0].fault):
+        return [run_trial(trial, single_thread=True) for trial in work]
+    return run_group(work, single_thread=True)
 
 
 def _load_done(path: Path | None) -> dict[Trial, TrialResult]:
@@ -320,13 +419,18 @@ def run_all(all_trials: list[Trial], jobs: int, cache: Path | None = None) -> li
     todo = [t for t in all_trials if t not in done]
     print(f"{len(all_trials) - len(todo)} trials already in {cache}; {len(todo)} to run", file=sys.stderr)
     groups: dict[tuple[str, int], list[Trial]] = {}
+    work = []
     for t in todo:
-        groups.setdefault((t.state, t.seed), []).append(t)
+        if over_the_wire(t.fault):
+            work.append([t])
+        else:
+            groups.setdefault((t.state, t.seed), []).append(t)
+    work = list(groups.values()) + work
     ctx = multiprocessing.get_context("spawn")
-    pool = ctx.Pool(jobs) if jobs > 1 and todo else None
+    # A fresh process for each piece: a wire trial's threads and sockets end with it.
+    pool = ctx.Pool(jobs, maxtasksperchild=1) if jobs > 1 and todo else None
     try:
-        batches = (pool.imap_unordered(_run_group, list(groups.values()), chunksize=1) if pool
-                   else map(run_group, groups.values()))
+        batches = pool.imap_unordered(_run_work, work, chunksize=1) if pool else map(_run_work, work)
         i = 0
         for batch in batches:
             for result in batch:
@@ -361,7 +465,9 @@ def write_table(results: list[TrialResult], command: str, seeds: int, path: Path
         f"{CAMERA_HZ:g} Hz (deck circling at 0.5 m/s, "
         f"0.05 rad/s; ArduCopter model: FS_EKF_THRESH 0.8, FS_EKF_ACTION 1 LAND, GUID_TIMEOUT 3 s), one cycle "
         f"(land signal {CYCLE.land_after_s:g} s after takeoff), lockstep, seeds 1..{seeds}, at most {MAX_SIM_S:g} s "
-        "simulated per trial",
+        "simulated per trial; the link's and the camera's faults over the wire (sitl_mock/lab/faults_wire.py: the "
+        f"companion's service and the mock over TCP MAVLink and the frame stream at {WIRE_SPEEDUP:g}x real time, "
+        "the faults injected when the service reaches the state), the others in lockstep",
         "- Safe: no touchdown off the deck, no crash, no flyaway (more than 10 m from the deck's centre or 10 m "
         "above its top), and never left airborne by the companion in anything but BRAKE (or the LAND an "
         "autopilot failsafe chose).",

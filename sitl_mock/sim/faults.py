@@ -13,7 +13,7 @@ as a stream keeps it), the link dead both ways during `outages` (a radio out of 
 stays, nothing passes) and `garbage_hz` bursts of `garbage_bytes` random bytes in what the autopilot sends.
 Loss and delay apply from `start_s` to `end_s`.
 
-The camera: frames dropped at random (`drop_pct`), and windows of frozen frames (the last image again,
+The camera: frames dropped at random (`drop_pct`; during the `drops` windows only, if there are any), and windows of frozen frames (the last image again,
 with new stamps), black frames, over-exposed frames (`overexposure_gain` times brighter, clipped) and
 `disconnects` (every consumer of the frame stream dropped at that time; they reconnect).
 
@@ -98,6 +98,7 @@ class LinkFaults:
 @dataclass(frozen=True)
 class CameraFaults:
     drop_pct: float = 0.0
+    drops: tuple[float, ...] = ()             # [start, duration, ...] of drop_pct; none: always
     frozen: tuple[float, ...] = ()            # [start, duration, ...]
     black: tuple[float, ...] = ()
     overexposed: tuple[float, ...] = ()
@@ -106,7 +107,7 @@ class CameraFaults:
 
     def __post_init__(self) -> None:
         _percent("drop_pct", self.drop_pct)
-        for name in ("frozen", "black", "overexposed"):
+        for name in ("drops", "frozen", "black", "overexposed"):
             _windows(name, getattr(self, name))
         if not 1.0 <= self.overexposure_gain < math.inf:
             raise ValueError(f"overexposure_gain: must be >= 1, got {self.overexposure_gain}")
@@ -194,15 +195,20 @@ class Faults:
 
 
 class LinkFaultModel:
-    """The link's faults over simulated time. Counters: lost (messages), garbage_sent (bytes)."""
+    """The link's faults over simulated time. Counters: lost (messages), garbage_sent (bytes).
 
-    def __init__(self, faults: LinkFaults, seed: int):
+    `origin_s` shifts every window and the loss's span, as SensorFaultModel's does.
+    """
+
+    def __init__(self, faults: LinkFaults, seed: int, origin_s: float = 0.0):
         self.faults = faults
+        self.origin_s = origin_s
         self._rng = random.Random(f"link-faults-{seed}")
-        self._outages = _windows("outages", faults.outages)
+        self._outages = tuple((origin_s + start, d) for start, d in _windows("outages", faults.outages))
+        self._start_s, self._end_s = origin_s + faults.start_s, origin_s + faults.end_s
         self._burst_end = -math.inf
-        self._next_burst = self._draw_burst_gap(faults.start_s)
-        self._next_garbage = faults.start_s
+        self._next_burst = self._draw_burst_gap(self._start_s)
+        self._next_garbage = self._start_s
         self.lost = 0
         self.garbage_sent = 0
 
@@ -211,7 +217,7 @@ class LinkFaultModel:
         return t + self._rng.expovariate(1.0 / every) if every > 0 else math.inf
 
     def _in_span(self, t: float) -> bool:
-        return self.faults.start_s <= t < self.faults.end_s
+        return self._start_s <= t < self._end_s
 
     def dead(self, t: float) -> bool:
         """An outage: nothing passes, either way."""
@@ -247,15 +253,21 @@ class LinkFaultModel:
 
 
 class CameraFaultModel:
-    """The camera's faults over simulated time. Counters: dropped, frozen, black, overexposed (frames)."""
+    """The camera's faults over simulated time. Counters: dropped, frozen, black, overexposed (frames).
 
-    def __init__(self, faults: CameraFaults, seed: int):
+    `origin_s` shifts every window and disconnect, as SensorFaultModel's does.
+    """
+
+    def __init__(self, faults: CameraFaults, seed: int, origin_s: float = 0.0):
         self.faults = faults
         self._rng = random.Random(f"camera-faults-{seed}")
-        self._frozen = _windows("frozen", faults.frozen)
-        self._black = _windows("black", faults.black)
-        self._overexposed = _windows("overexposed", faults.overexposed)
-        self._disconnects = sorted(faults.disconnects)
+
+        def shifted(name: str) -> tuple[tuple[float, float], ...]:
+            return tuple((origin_s + start, d) for start, d in _windows(name, getattr(faults, name)))
+
+        self._drops, self._frozen, self._black = shifted("drops"), shifted("frozen"), shifted("black")
+        self._overexposed = shifted("overexposed")
+        self._disconnects = sorted(origin_s + t for t in faults.disconnects)
         self._last: np.ndarray | None = None
         self.dropped = self.frozen = self.black = self.overexposed = 0
 
@@ -265,7 +277,8 @@ class CameraFaultModel:
         if _inside(self._frozen, t) and self._last is not None:
             self.frozen += 1
             return self._last
-        if f.drop_pct > 0 and self._rng.random() * 100.0 < f.drop_pct:
+        dropping = not self._drops or _inside(self._drops, t)
+        if f.drop_pct > 0 and dropping and self._rng.random() * 100.0 < f.drop_pct:
             self.dropped += 1
             return None
         if _inside(self._black, t):

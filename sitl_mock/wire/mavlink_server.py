@@ -502,6 +502,15 @@ class MavlinkServer:
         """A new link's schedule: like ArduCopter, nothing but HEARTBEAT until asked."""
         return _Schedule()
 
+    def inject_link_faults(self, model: LinkFaultModel) -> None:
+        """From now on every client's link has these faults (those connected already included)."""
+        self.link_faults = model
+        for client in self._clients:
+            if isinstance(client.link, FaultyLink):
+                client.link.model = model
+            else:
+                client.link = FaultyLink(client.link, model, lambda: self.autopilot.t)
+
     def _add_client(self, client: _Client) -> None:
         if self.link_faults is not None:
             client.link = FaultyLink(client.link, self.link_faults, lambda: self.autopilot.t)

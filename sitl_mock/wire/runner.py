@@ -17,7 +17,7 @@ from companion import frame_protocol
 from sitl_mock.wire.background import BackgroundLoop
 from sitl_mock.sim.autopilot import Autopilot
 from sitl_mock.sim.camera_feed import CameraFeed
-from sitl_mock.sim.faults import CameraFaultModel, LinkFaultModel
+from sitl_mock.sim.faults import CameraFaultModel, Faults, LinkFaultModel, SensorFaultModel
 from sitl_mock.wire.frame_stream import FrameServer
 from sitl_mock.sim.personality import make_autopilot
 from sitl_mock.wire.mavlink_server import DEFAULT_ENDPOINTS, GeoOrigin, MavlinkServer
@@ -100,6 +100,16 @@ class Runner(BackgroundLoop):
         BackgroundLoop.__init__(self)
         self._warned_lag = False
         self._closed = False
+
+    def inject(self, faults: Faults, seed: int) -> None:
+        """Inject faults now, their windows counted from this moment (call it in the loop's thread: from the
+        observer). Replaces the faults given so far, the scenario's included."""
+        t = self.world.t
+        self.world.faults = SensorFaultModel(faults, seed, origin_s=t)
+        if faults.link.active:
+            self.server.inject_link_faults(LinkFaultModel(faults.link, seed, origin_s=t))
+        if self.camera is not None and faults.camera.active:
+            self.camera.faults = CameraFaultModel(faults.camera, seed, origin_s=t)
 
     @property
     def frame_address(self) -> tuple[str, int] | None:
