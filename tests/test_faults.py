@@ -105,6 +105,37 @@ def test_camera_faults_black_overexposed_frozen_and_dropped_frames():
     assert kept / 3000 == pytest.approx(0.5, abs=0.03)
 
 
+def test_link_and_camera_faults_counted_from_their_origin_as_a_campaign_injects_them():
+    link = LinkFaultModel(LinkFaults(outages=(1.0, 2.0), loss_pct=100.0, start_s=5.0, end_s=6.0), seed=0,
+                          origin_s=100.0)
+    assert not link.lose(1.5) and not link.lose(100.5) and link.lose(101.5) and not link.lose(103.5)
+    assert link.lose(105.5) and not link.lose(106.5)         # the loss's span moved as well
+    camera = CameraFaultModel(CameraFaults(black=(1.0, 1.0), disconnects=(3.0,), drop_pct=100.0, drops=(5.0, 1.0)),
+                              seed=0, origin_s=50.0)
+    image = np.full((4, 4, 3), 100, np.uint8)
+    assert camera.frame(1.5, image) is image and not camera.frame(51.5, image).any()
+    assert not camera.disconnect_due(3.0) and camera.disconnect_due(53.0) and not camera.disconnect_due(54.0)
+    assert camera.frame(54.9, image) is image and camera.frame(55.5, image) is None and camera.frame(56.0, image) is image
+
+
+def test_a_fault_injected_in_a_running_mock_reaches_a_link_already_connected():
+    # A campaign injects when the companion reaches a state, long after it connected (Runner.inject).
+    rig = Rig()
+    try:
+        rig.wait_for(lambda: rig.service.link is not None and rig.service.link.connected, 10.0, "connected")
+        # The clock's rate fitted: until then the service takes 1 (real hardware) and a heartbeat's age is halved.
+        rig.wait_for(lambda: rig.service.link.timeline.fitted and rig.service.link.heartbeat_age_s() < 1.5, 5.0,
+                     "heartbeats, the clock fitted")
+        injected = rig.world.t
+        rig.runner.inject(Faults(link=LinkFaults(outages=(0.0, 3.0))), seed=1)
+        rig.wait_for(lambda: rig.world.t > injected + 2.5, 5.0, "2.5 s of the outage")
+        assert rig.service.link.heartbeat_age_s() > 1.5       # nothing through: the outage acts on this link
+        rig.wait_for(lambda: rig.service.link.heartbeat_age_s() < 1.5, 5.0, "heartbeats again after the outage")
+        assert rig.world.t >= injected + 3.0 and rig.runner.server.link_faults.lost > 0
+    finally:
+        rig.close()
+
+
 def test_fault_keys_are_checked_and_a_faults_file_replaces_the_scenarios(tmp_path):
     scenario = scenario_from_dict({"faults": {"link": {"loss_pct": 5, "outages": [20, 4]},
                                               "camera": {"black": [30, 2]}}})
@@ -278,6 +309,16 @@ def test_lockstep_the_faults_table_tells_the_autopilots_failsafe_from_the_compan
     assert result.acted == "EKF failsafe: LAND"
     assert "let go (mode changed)" in result.companion
     assert not result.safe and "on the ground" in result.why_unsafe
+
+
+def test_over_the_wire_the_faults_table_flies_a_10_s_link_outage_in_the_landing_and_the_companion_tracks_again():
+    # The table's wire trial: the service and the mock over TCP; nothing through for 10 s from the land signal.
+    # The heartbeat times out after 5 s, GUID_TIMEOUT stopped the vehicle after 3 s; the link back, it tracks on.
+    result = run_trial(Trial("link outage", "severe", "landing", seed=1))
+    assert result.safe, result.why_unsafe
+    assert "link lost, reconnected" in result.companion and result.companion.split(" [")[0].endswith("TRACKING")
+    assert result.acted == "GUID_TIMEOUT: stopped"
+    assert result.max_distance_m < 6.0 and result.sim_s >= result.injected_t + 10.0
 
 
 @pytest.mark.parametrize("state", ["tracking", "final descent"])

@@ -101,9 +101,12 @@ class _Trial:
             return state == State.LANDING
         if s == "final descent":
             return any(text.startswith("final descent from") for text in texts)
-        # On the deck: as in lockstep (DECK_INJECT_S, 0.5 s before the takeoff signal), once the camera is open.
+        # On the deck: as in lockstep (DECK_INJECT_S, 0.5 s before the takeoff signal), once the camera is open
+        # and the service has fitted the autopilot clock's rate (until then it takes the 1 of real hardware, and
+        # would time a heartbeat out at half the mock's speed-up).
         self.camera_open |= any(text.startswith("camera ") and text.endswith(" open") for text in texts)
-        return self.camera_open and t >= table.DECK_INJECT_S
+        link = self.service.link
+        return self.camera_open and link is not None and link.timeline.fitted and t >= table.DECK_INJECT_S
 
     def _summary(self) -> str:
         sup = self.service.supervisor

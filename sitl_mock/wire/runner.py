@@ -8,6 +8,7 @@ races to catch up after a stall: it re-anchors its clock and says so once.
 from __future__ import annotations
 
 import logging
+import queue
 import signal
 import threading
 import time
@@ -100,10 +101,14 @@ class Runner(BackgroundLoop):
         BackgroundLoop.__init__(self)
         self._warned_lag = False
         self._closed = False
+        self._injections: queue.SimpleQueue[tuple[Faults, int]] = queue.SimpleQueue()
 
     def inject(self, faults: Faults, seed: int) -> None:
-        """Inject faults now, their windows counted from this moment (call it in the loop's thread: from the
-        observer). Replaces the faults given so far, the scenario's included."""
+        """Inject faults at the next physics step, their windows counted from it (from any thread). They replace
+        the faults given so far, the scenario's included."""
+        self._injections.put((faults, seed))
+
+    def _inject_now(self, faults: Faults, seed: int) -> None:
         t = self.world.t
         self.world.faults = SensorFaultModel(faults, seed, origin_s=t)
         if faults.link.active:
@@ -140,6 +145,8 @@ class Runner(BackgroundLoop):
         while not self._stop.is_set():
             if duration_s is not None and world.t + _TIME_EPS_S >= duration_s:
                 return
+            while not self._injections.empty():
+                self._inject_now(*self._injections.get())
             self.autopilot.step(dt)
             if self.observer is not None:
                 self.observer(world, self.autopilot)
