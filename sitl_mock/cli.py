@@ -163,6 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="with --ardupilot: turn the SITL's GPS off (SIM_GPS1_ENABLE 0, for the rest of the run) S "
                            "seconds after the companion first reaches TRACKING; the companion should land on the "
                            "deck before ArduCopter's EKF failsafe lands elsewhere (about 8 s)")
+    demo.add_argument("--link-outage-in-tracking", type=_positive_float, nargs=2, default=None,
+                      metavar=("S", "D"),
+                      help="with --ardupilot: the companion's link to the SITL (through a relay) silent for D seconds "
+                           "from S seconds after the companion first reaches TRACKING; ArduCopter's GUID_TIMEOUT "
+                           "stops the vehicle, the companion reconnects and tracks again")
     demo.add_argument("--log-dir", default=None, metavar="DIR",
                       help="keep the companion's flight logs (one CSV a flight) in DIR; by default they go to a "
                            "temporary folder, removed at the end")
@@ -325,6 +330,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"{PROG} demo: error: --gps-off-in-tracking needs --ardupilot (in the mock, a GPS loss is "
               "ekf.gps_losses in a faults file: sitl-mock --faults FILE)", file=sys.stderr)
         return 2
+    if args.ardupilot is None and args.link_outage_in_tracking is not None:
+        print(f"{PROG} demo: error: --link-outage-in-tracking needs --ardupilot (in the mock, a link outage is "
+              "link.outages in a faults file: sitl-mock --faults FILE)", file=sys.stderr)
+        return 2
+    if args.gps_off_in_tracking is not None and args.link_outage_in_tracking is not None:
+        print(f"{PROG} demo: error: --gps-off-in-tracking and --link-outage-in-tracking: one fault a run",
+              file=sys.stderr)
+        return 2
     if args.ardupilot is None:
         from sitl_mock.lab.demo import main as demo_main
         return demo_main(speedup=args.speedup, cycles=args.cycles, config=args.config or "sim",
@@ -333,7 +346,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         ok, summary = run_ardupilot_demo(args.ardupilot, args.cycles, args.ship_speed, args.config or "ardupilot",
                                          echo=lambda text: print(text, flush=True), ship_circle_m=args.ship_circle,
-                                         log_dir=log_dir, gps_off_in_tracking_s=args.gps_off_in_tracking)
+                                         log_dir=log_dir, gps_off_in_tracking_s=args.gps_off_in_tracking,
+                                         link_outage_in_tracking=args.link_outage_in_tracking)
     except SitlError as exc:
         print(f"{PROG} demo: {exc}", file=sys.stderr)
         return 2

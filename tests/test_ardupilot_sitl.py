@@ -44,6 +44,29 @@ def test_an_ekf_lost_while_tracking_on_the_real_arducopter_lands_on_the_deck_in_
     assert ok, summary + "\n" + "\n".join(lines[-40:])
 
 
+def test_a_10_s_link_outage_while_tracking_on_the_real_arducopter_stops_the_vehicle_then_it_tracks_and_lands(
+        arducopter_sitl, tmp_path):
+    # What the faults table's wire trials fly against the mock ("link outage", severe): nothing through for 10 s.
+    # ArduCopter's GUID_TIMEOUT (3 s) stops the vehicle, the companion declares the link lost after 5 s without a
+    # heartbeat and reconnects once it is back, re-localizes and tracks. The land signal 30 s after tracking (re)starts,
+    # after the outage. Measured at 8e2d1c5: 1 s before the link came back the vehicle at 0.03 m/s, the deck at 0.49 m/s,
+    # 3.0 m apart; reconnected 2 s after; landed 0.062 m from the deck's centre.
+    import re
+
+    config = tmp_path / "late_land.yaml"
+    config.write_text("extends: ardupilot\ncycles:\n  land_after_s: 30.0\n")
+    binary, _ = arducopter_sitl
+    lines = []
+    ok, summary = run_ardupilot_demo(binary, cycles=1, ship_speed_mps=0.5, config=str(config), echo=lines.append,
+                                     link_outage_in_tracking=(2.0, 10.0))
+    assert any("autopilot link lost (no heartbeat" in line for line in lines), "\n".join(lines[-40:])
+    before_back = next(line for line in lines if "1 s before the link is back" in line)
+    vehicle, deck = (float(v) for v in re.search(r"vehicle ([\d.]+) m/s, deck ([\d.]+) m/s", before_back).groups())
+    assert vehicle < 0.15 and deck > 0.4, before_back              # stopped by GUID_TIMEOUT; the deck drove on
+    assert sum("connected to the autopilot" in line for line in lines) == 2
+    assert ok, summary + "\n" + "\n".join(lines[-40:])
+
+
 def test_a_gps_loss_in_a_guided_hover_ends_in_the_ekf_failsafe_s_land_after_dead_reckoning(arducopter_sitl):
     # What the mock's gps_losses fault models (sitl_mock/sim/faults.py): no GPS, the EKF dead-reckons with its
     # variances low, and about 8 s later ArduCopter's EKF failsafe (FS_EKF_ACTION 1) switches GUIDED to LAND.

@@ -16,6 +16,7 @@ binary, in ../run/ beside its folder, or in $ARDUPILOT_SITL_PARAMS.
 """
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import socket
@@ -28,6 +29,7 @@ from pathlib import Path
 
 from sitl_mock.lab.demo import CompanionProcess
 from sitl_mock.wire.attach import Attach
+from sitl_mock.wire.relay import Relay
 
 REPO = Path(__file__).resolve().parents[2]
 PARAMS_DIR = REPO / "config" / "ardupilot"
@@ -123,28 +125,76 @@ def _gps_off_in_tracking(attach: Attach, delay_s: float, echo):
     return watch
 
 
+class _LinkOutage:
+    """An echo that, on the companion's first `-> TRACKING`, silences its link to the SITL (the relay) delay_s
+    later for duration_s, and says how fast the vehicle and the deck went (the attach's truth) 1 s before the
+    silence ended: GUID_TIMEOUT (3 s) should have stopped the vehicle by then, the deck driving on."""
+
+    def __init__(self, relay: Relay, attach: Attach, delay_s: float, duration_s: float, echo):
+        self.relay, self.attach, self.delay_s, self.duration_s, self.echo = relay, attach, delay_s, duration_s, echo
+        self._started = threading.Event()
+
+    def __call__(self, line: str) -> None:
+        self.echo(line)
+        if "-> TRACKING" in line and not self._started.is_set():
+            self._started.set()
+            threading.Thread(target=self._outage, daemon=True).start()
+
+    def _speeds(self) -> str:
+        t = self.attach.sitl_time_s()
+        v = self.attach.vehicle_at(t) if t is not None else None
+        d = self.attach.deck_at(t) if t is not None else None
+        if v is None or d is None:
+            return "no truth"
+        return (f"vehicle {math.hypot(v.vn, v.ve):.2f} m/s, deck {math.hypot(d.vn, d.ve):.2f} m/s, "
+                f"{math.hypot(v.north - d.north, v.east - d.east):.1f} m apart")
+
+    def _outage(self) -> None:
+        time.sleep(self.delay_s)
+        self.relay.silent()
+        self.echo(f"sitl-mock demo: link silent for {self.duration_s:g} s ({self._speeds()})")
+        time.sleep(max(self.duration_s - 1.0, 0.0))
+        self.echo(f"sitl-mock demo: 1 s before the link is back: {self._speeds()}")
+        time.sleep(min(self.duration_s, 1.0))
+        self.relay.resume()
+        self.echo("sitl-mock demo: link back")
+
+
 def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: float = 0.5, config: str = "ardupilot",
                        echo=print, timeout_s: float | None = None,
                        ship_circle_m: float = SHIP_CIRCLE_M, log_dir: Path | None = None,
-                       gps_off_in_tracking_s: float | None = None) -> tuple[bool, str]:
+                       gps_off_in_tracking_s: float | None = None,
+                       link_outage_in_tracking: tuple[float, float] | None = None) -> tuple[bool, str]:
     """Fly `cycles` on the real SITL; (every cycle landed on the deck and rode away on it, the summary line). The
     companion's flight logs go to log_dir, or to a temporary folder removed at the end. gps_off_in_tracking_s:
-    the SITL's GPS is turned off (SIM_GPS1_ENABLE 0, for good) that long after the companion first says TRACKING."""
+    the SITL's GPS is turned off (SIM_GPS1_ENABLE 0, for good) that long after the companion first says TRACKING.
+    link_outage_in_tracking (delay, duration): the companion's link to the SITL goes through a relay, silent
+    for duration seconds from delay seconds after the companion first says TRACKING."""
+    if gps_off_in_tracking_s is not None and link_outage_in_tracking is not None:
+        raise ValueError("one fault a run: a GPS off or a link outage")
     wall0 = time.monotonic()
     sitl = ArduCopterSitl(binary, ship_speed_mps, ship_circle_m=ship_circle_m)
-    attach = companion = None
+    attach = companion = relay = None
     own_dir = tempfile.TemporaryDirectory(prefix="companion-sitl-") if log_dir is None else None
     log_dir = Path(own_dir.name) if own_dir is not None else log_dir
     try:
-        command = [sys.executable, "-m", "companion.cli", "run", "--connect", "tcp:127.0.0.1:5760", "--config", config,
-                   "--mission", "cycles", "--cycles", str(cycles), "--log-dir", str(log_dir)]
+        port = SITL_PORTS[0]
+        if link_outage_in_tracking is not None:
+            relay = Relay(("127.0.0.1", SITL_PORTS[0]))
+            port = relay.port
+        command = [sys.executable, "-m", "companion.cli", "run", "--connect", f"tcp:127.0.0.1:{port}", "--config",
+                   config, "--mission", "cycles", "--cycles", str(cycles), "--log-dir", str(log_dir)]
         echo(f"sitl-mock demo: ArduCopter SITL {binary}, ship {ship_speed_mps:g} m/s on a {ship_circle_m / 2:g} m "
              "circle")
         attach = Attach(frame_port=0, printer=lambda line: echo("attach: " + line))
         host, port = attach.frame_address
         command += ["--camera", f"sim:{host}:{port}"]
         echo("sitl-mock demo: starting " + " ".join(command[2:]))
-        watch = echo if gps_off_in_tracking_s is None else _gps_off_in_tracking(attach, gps_off_in_tracking_s, echo)
+        watch = echo
+        if gps_off_in_tracking_s is not None:
+            watch = _gps_off_in_tracking(attach, gps_off_in_tracking_s, echo)
+        elif relay is not None:
+            watch = _LinkOutage(relay, attach, *link_outage_in_tracking, echo)
         companion = CompanionProcess(command, watch)
         attach.start()                       # 5763 opens once the companion is on 5760
         code = companion.wait(timeout_s if timeout_s is not None else BOOT_S + CYCLE_S * cycles)
@@ -157,6 +207,8 @@ def run_ardupilot_demo(binary: Path | str, cycles: int = 3, ship_speed_mps: floa
             companion.kill()
         if attach is not None:
             attach.close()
+        if relay is not None:
+            relay.close()
         sitl.stop()
         if own_dir is not None:
             own_dir.cleanup()
