@@ -20,8 +20,8 @@ counted in `dropped`. Grabbing never blocks the event loop: the frame stream
 is read with asyncio streams; an OpenCV source is read by a thread that owns
 its VideoCapture (rather than `asyncio.to_thread` per read, so that stopping
 never releases a capture while another thread is inside `read`). After an
-error the source is reconnected or reopened with a backoff, counted in
-`reconnects`; the end of a video file is the end of the source (`finished`).
+error the source is reconnected or reopened, counted in `reconnects`: at once if it had been delivering
+frames, else after reconnect_s, doubling after each failure; the end of a video file is the end of the source (`finished`).
 A file is played at its own frame rate, as a camera would deliver it.
 
 The simulator's wire format is read here from its documentation (the
@@ -94,6 +94,11 @@ class CameraSpec:
         if self.kind == GSTREAMER:
             return f"gst:{self.target}"
         return str(self.target)
+
+
+def _next_delay(delay: float, reconnect_s: float) -> float:
+    """The wait after a failed reconnect: doubled from at least reconnect_s, at most _BACKOFF_MAX_FACTOR times it."""
+    return min(max(2 * delay, reconnect_s), _BACKOFF_MAX_FACTOR * reconnect_s)
 
 
 @dataclass(frozen=True)
@@ -269,7 +274,7 @@ class CameraReader:
                 if self.spec.kind == FILE or loop.time() + delay > deadline:
                     raise
                 await asyncio.sleep(delay)
-                delay = min(2 * delay, _BACKOFF_MAX_FACTOR * self.config.reconnect_s)
+                delay = _next_delay(delay, self.config.reconnect_s)
         if self.spec.kind == SIM:
             self._task = asyncio.create_task(self._run_sim(streams), name=f"camera {self.spec}")
         else:
@@ -370,11 +375,11 @@ class CameraReader:
                     streams = await self._connect_sim()
                 except CameraError as exc:
                     self._error(str(exc))
-                    delay = min(2 * delay, _BACKOFF_MAX_FACTOR * self.config.reconnect_s)
+                    delay = _next_delay(delay, self.config.reconnect_s)
                     continue
                 self.reconnects += 1
-                delay = self.config.reconnect_s
             reader, writer = streams
+            received = self.received
             try:
                 await self._read_sim(reader)
             except asyncio.IncompleteReadError:
@@ -384,6 +389,10 @@ class CameraReader:
             finally:
                 writer.close()
                 streams = None
+            # A stream that delivered frames and broke (the other end restarted, a hiccup): reconnect at once, so
+            # a flight loses a few frames rather than the reconnect_s that would start a re-localization. A
+            # failed attempt then backs off from reconnect_s.
+            delay = 0.0 if self.received > received else self.config.reconnect_s
 
     async def _read_sim(self, reader: asyncio.StreamReader) -> None:
         """Frames until the stream fails (an exception: EOF, a socket error, or bytes out of sync)."""
@@ -448,6 +457,7 @@ class CameraReader:
         period_s = self._file_period_s(capture) if is_file else 0.0
         due = time.monotonic()
         delay = self.config.reconnect_s
+        streamed = False                  # frames since the capture was (re)opened
         try:
             while not self._stopping.is_set():
                 if capture is None:
@@ -456,11 +466,12 @@ class CameraReader:
                     try:
                         capture = self._open_capture()
                     except CameraError as exc:
-                        delay = min(2 * delay, _BACKOFF_MAX_FACTOR * self.config.reconnect_s)
+                        delay = _next_delay(delay, self.config.reconnect_s)
                         if not post(self._error, str(exc)):
                             break
                         continue
                     delay = self.config.reconnect_s
+                    streamed = False
                     if not post(self._reopened):
                         break
                 try:
@@ -475,6 +486,8 @@ class CameraReader:
                 if not ok:
                     capture.release()
                     capture = None
+                    # As the frame stream does (_run_sim): a camera that was delivering is reopened at once.
+                    delay = 0.0 if streamed else self.config.reconnect_s
                     if not post(self._error, "read failed: reopening the camera"):
                         break
                     continue
@@ -483,6 +496,7 @@ class CameraReader:
                              post(self._bad_frame, f"unusable image {image.dtype} {image.shape}"))
                 if not delivered:
                     break
+                streamed |= bgr is not None
                 if is_file:             # play at the file's rate, on a schedule so the rate does not drift
                     due += period_s
                     if self._stopping.wait(max(0.0, due - time.monotonic())):

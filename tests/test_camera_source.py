@@ -208,6 +208,45 @@ def test_reconnects_after_the_simulator_restarts():
     assert reader.errors >= 1 and reader.last_error
 
 
+def test_a_stream_that_was_delivering_is_reconnected_at_once_after_it_drops_and_a_failing_one_backs_off():
+    # The faults table's "camera disconnects": the simulator drops its consumers. Waiting reconnect_s (1 s by
+    # default) would lose the deck for longer than the mission's 0.5 s and start a re-localization.
+    async def main():
+        sim = Sim()
+        reader = sim_reader(sim, reconnect_s=5.0)
+        await reader.start()
+        await sim.wait_for_client()
+        first = None
+        while first is None:
+            sim.publish(1.0)
+            first = await reader.next_frame(timeout_s=0.05)
+        sim.server.drop_clients()
+        t0 = time.monotonic()
+        while reader.reconnects < 1 and time.monotonic() - t0 < 4.0:
+            await asyncio.sleep(0.005)
+        reconnect_s = time.monotonic() - t0
+        second = None
+        while second is None:
+            sim.publish(2.0)
+            second = await reader.next_frame(first.seq, timeout_s=0.05)
+        # Now a simulator that is gone: the immediate attempt fails, the next waits reconnect_s.
+        port, errors_before = sim.port, reader.errors
+        sim.close()
+        await asyncio.sleep(0.5)
+        errors_soon = reader.errors - errors_before
+        again = Sim(port)
+        await asyncio.sleep(1.0)
+        reconnects_within_1_s = reader.reconnects
+        reader.stop()
+        again.close()
+        return reconnect_s, errors_soon, reconnects_within_1_s
+
+    reconnect_s, errors_soon, reconnects_within_1_s = run(main())
+    assert reconnect_s < 1.0                  # not the 5 s of reconnect_s
+    assert errors_soon == 2                   # the stream's end and the immediate attempt that failed
+    assert reconnects_within_1_s == 1         # backing off: no reconnect in the 1.5 s after, of a 5 s wait
+
+
 def test_frozen_for_s_grows_when_the_simulator_stops_publishing():
     async def main():
         sim = Sim()
