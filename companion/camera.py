@@ -20,8 +20,9 @@ counted in `dropped`. Grabbing never blocks the event loop: the frame stream
 is read with asyncio streams; an OpenCV source is read by a thread that owns
 its VideoCapture (rather than `asyncio.to_thread` per read, so that stopping
 never releases a capture while another thread is inside `read`). After an
-error the source is reconnected or reopened, counted in `reconnects`: at once if it had been delivering
-frames, else after reconnect_s, doubling after each failure; the end of a video file is the end of the source (`finished`).
+error the source is reconnected or reopened, counted in `reconnects`: at once if it had been
+delivering frames, else after reconnect_s, doubling after each failure; the end of a video file is
+the end of the source (`finished`).
 A file is played at its own frame rate, as a camera would deliver it.
 
 The simulator's wire format is read here from its documentation (the

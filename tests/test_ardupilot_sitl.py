@@ -49,8 +49,8 @@ def test_a_10_s_link_outage_while_tracking_on_the_real_arducopter_stops_the_vehi
     # What the faults table's wire trials fly against the mock ("link outage", severe): nothing through for 10 s.
     # ArduCopter's GUID_TIMEOUT (3 s) stops the vehicle, the companion declares the link lost after 5 s without a
     # heartbeat and reconnects once it is back, re-localizes and tracks. The land signal 30 s after tracking (re)starts,
-    # after the outage. Measured at 205681f: 1 s before the link came back the vehicle at 0.03 m/s, the deck at 0.49 m/s,
-    # 3.0 m apart; reconnected 2 s after; landed 0.062 m from the deck's centre.
+    # after the outage. Measured at 205681f: 1 s before the link came back the vehicle at 0.03 m/s, the deck at
+    # 0.49 m/s, 3.0 m apart; reconnected 2 s after; landed 0.062 m from the deck's centre.
     import re
 
     config = tmp_path / "late_land.yaml"

@@ -115,7 +115,8 @@ def test_link_and_camera_faults_counted_from_their_origin_as_a_campaign_injects_
     image = np.full((4, 4, 3), 100, np.uint8)
     assert camera.frame(1.5, image) is image and not camera.frame(51.5, image).any()
     assert not camera.disconnect_due(3.0) and camera.disconnect_due(53.0) and not camera.disconnect_due(54.0)
-    assert camera.frame(54.9, image) is image and camera.frame(55.5, image) is None and camera.frame(56.0, image) is image
+    assert camera.frame(54.9, image) is image and camera.frame(55.5, image) is None
+    assert camera.frame(56.0, image) is image
 
 
 def test_a_fault_injected_in_a_running_mock_reaches_a_link_already_connected():

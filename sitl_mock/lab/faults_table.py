@@ -3,8 +3,8 @@ at two sizes, in each state that matters, and write what happened into docs/faul
 
 The link's and the camera's faults are flown over the wire (faults_wire.py: the companion's service and the
 mock over TCP MAVLink and the frame stream, at WIRE_SPEEDUP times real time), since they act on what
-lockstep does not have; the rest in lockstep, as follows. Every lockstep trial is one flight (sitl_mock.lab.harness: the real Supervisor against the world and
-ArduCopter's model, with its EKF failsafe and GUID_TIMEOUT) from the deck, with the `sim` configuration
+lockstep does not have; the rest in lockstep, as follows. Every lockstep trial is one flight
+(sitl_mock.lab.harness: the real Supervisor against the world and ArduCopter's model, with its EKF failsafe and GUID_TIMEOUT) from the deck, with the `sim` configuration
 (the project's default core, hold mode BRAKE) on the simulator's default world (the deck circling at
 0.5 m/s, 0.05 rad/s), one takeoff, tracking and landing cycle (the land signal 10 s after takeoff). The
 fault's windows start when the flight reaches the state (`STATES`): 2 s into TRACKING, at the land signal,
@@ -193,7 +193,7 @@ def trials(seeds: int) -> list[Trial]:
             for state in STATES for seed in range(1, seeds + 1)]
 
 
-def _faults_for(trial: Trial) -> Faults:
+def faults_for(trial: Trial) -> Faults:
     faults = FAULTS[trial.fault][trial.size][1]
     if faults.wind.gusts:       # each trial's gust from its own bearing
         bearing = random.Random(f"gust-{trial.seed}-{trial.state}").uniform(0.0, 360.0)
@@ -273,9 +273,9 @@ def inject_and_fly(injection: _Injection, trial: Trial, wall0: float) -> TrialRe
         flight.close()
         return TrialResult(trial, None, False, "state never reached", "", "", "-", 0.0, 0.0, world.t,
                            time.perf_counter() - wall0)
-    faults = _faults_for(trial)
+    faults = faults_for(trial)
     world.faults = SensorFaultModel(faults, trial.seed, origin_s=injected_t)
-    fault_end = injected_t + _duration_s(faults)
+    fault_end = injected_t + fault_duration_s(faults)
     watch = TrialWatch(injected_t, fault_end, injection.state)
     seen_decision = injection.decision
     try:
@@ -290,7 +290,7 @@ def inject_and_fly(injection: _Injection, trial: Trial, wall0: float) -> TrialRe
     finally:
         flight.close()
     return judge(trial, injected_t, world, ap, sup.in_control, hold, world.touchdowns[injection.touchdowns_before:],
-                 ap.failsafes[injection.failsafes_before:], _companion_summary(watch.states, watch.texts, hold),
+                 ap.failsafes[injection.failsafes_before:], companion_summary(watch.states, watch.texts, hold),
                  watch.max_distance, watch.max_height, time.perf_counter() - wall0)
 
 
@@ -346,7 +346,7 @@ def judge(trial: Trial, injected_t: float, world, ap, in_control: bool, hold: st
         _outcome(world, ap, touchdowns, airborne), max_distance, max_height, world.t, wall_s)
 
 
-def _duration_s(faults: Faults) -> float:
+def fault_duration_s(faults: Faults) -> float:
     """When the last window of the faults ends, from the injection."""
     link, camera = faults.link, faults.camera
     flat = (faults.rangefinder.dropouts + faults.rangefinder.spikes + faults.ekf.unhealthy + faults.ekf.glitches
@@ -368,7 +368,7 @@ def _reached(state: str, decision, t: float, tracking_since: float | None) -> bo
     return False
 
 
-def _companion_summary(states: list[str], texts: list[str], hold: str) -> str:
+def companion_summary(states: list[str], texts: list[str], hold: str) -> str:
     path = " > ".join(states)
     notes = []
     if any(t.startswith("takeoff held") for t in texts):

@@ -50,7 +50,7 @@ class _Trial:
 
     def __init__(self, trial: table.Trial, runner: Runner, service: Service, log: _CompanionLog):
         self.trial, self.runner, self.service, self.log = trial, runner, service, log
-        self.faults = table._faults_for(trial)
+        self.faults = table.faults_for(trial)
         self.watch: table.TrialWatch | None = None
         self.injected_t: float | None = None
         self.touchdowns_before = self.failsafes_before = self.texts_seen = 0
@@ -58,6 +58,7 @@ class _Trial:
         self.camera_open = False
         self.ended = threading.Event()
         self.error: BaseException | None = None
+        self.result: table.TrialResult | None = None
 
     def __call__(self, world, autopilot) -> None:
         if self.ended.is_set():
@@ -80,7 +81,7 @@ class _Trial:
                 self.injected_t = world.t
                 self.touchdowns_before, self.failsafes_before = len(world.touchdowns), len(ap.failsafes)
                 self.runner.inject(self.faults, self.trial.seed)
-                self.watch = table.TrialWatch(world.t, world.t + table._duration_s(self.faults), state.value)
+                self.watch = table.TrialWatch(world.t, world.t + table.fault_duration_s(self.faults), state.value)
             elif world.t >= table.MAX_SIM_S:
                 self.ended.set()
             return
@@ -110,7 +111,7 @@ class _Trial:
 
     def _summary(self) -> str:
         sup = self.service.supervisor
-        summary = table._companion_summary(self.watch.states, self.watch.texts,
+        summary = table.companion_summary(self.watch.states, self.watch.texts,
                                            sup.profile.hold_mode(sup.safety.hold_mode))
         notes = []
         if any(text.startswith("autopilot link lost") for text in self.watch.texts):
