@@ -205,17 +205,19 @@ def make_ground_texture(name: str, size_px: int, rng: np.random.Generator) -> np
 
 @functools.lru_cache(maxsize=2)
 def _ground_mips(name: str, size_px: int, seed: int) -> tuple[np.ndarray, ...]:
-    """Mip levels of the ground tile, each stored as 2 x 2 copies of itself (read-only, shared by cameras).
+    """Mip levels of the ground tile, each stored as 2 x 2 copies of itself in BGRA (read-only, shared by cameras).
 
     Generating the tile takes most of a second, hence the cache. The 2 x 2 layout
     is still exactly periodic, so BORDER_WRAP stays correct on it, while a view
     centred in it never reaches its border and can use OpenCV's much faster
-    non-wrapping warp.
+    non-wrapping warp. BGRA: OpenCV warps four channels faster than three (0.35
+    against 0.46 ms for a 640 x 480 nearest-neighbour view, one thread), more
+    than the conversion back to BGR costs (0.03 ms); each channel's value is the same.
     """
     level = make_ground_texture(name, size_px, np.random.default_rng([seed, _TEXTURE_STREAM]))
     mips = []
     for _ in range(_MIP_LEVELS):
-        tiled = np.tile(level, (2, 2, 1))
+        tiled = cv2.cvtColor(np.tile(level, (2, 2, 1)), cv2.COLOR_BGR2BGRA)
         tiled.flags.writeable = False
         mips.append(tiled)
         # Exact 2x2 box averages (INTER_AREA at factor 2) never mix opposite
@@ -330,13 +332,14 @@ class DownwardCamera:
         self._corner_pixels = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
         self._margin_rect = np.array([[-m, -m], [w - 1 + m, -m], [w - 1 + m, h - 1 + m], [-m, h - 1 + m]])
         self._black = np.zeros((h, w, 3), np.uint8)   # constant frames, copied (a numpy fill would cost 2 ms)
+        self._ground_bgra = np.empty((h, w, 4), np.uint8)   # the warped ground, before its conversion to BGR
         self._interior = np.full((h, w, 3), _shade(platform.color_bgr, _INTERIOR_SHADE), np.uint8)
 
     @property
     def ground_texture_bgr(self) -> np.ndarray:
         """The full-resolution ground tile (see module docstring for its mapping to the ground)."""
         n = self.config.texture_size_px
-        return self._mips[0][:n, :n]
+        return self._mips[0][:n, :n, :3]
 
     # ---- geometry -------------------------------------------------------
 
@@ -457,13 +460,14 @@ class DownwardCamera:
         texel_from_img = np.linalg.inv(_ground_homography(self._K_canvas, p_world_cam, R_world_cam) @ world_from_texel)
         border = cv2.BORDER_REPLICATE if self._view_inside(texel_from_img, texture.shape[0]) else cv2.BORDER_WRAP
         flags = cv2.WARP_INVERSE_MAP | (cv2.INTER_LINEAR if detail_boxes is None else cv2.INTER_NEAREST)
-        cv2.warpPerspective(texture, texel_from_img, self._canvas_wh, dst=frame, flags=flags, borderMode=border)
+        ground = self._ground_bgra
+        cv2.warpPerspective(texture, texel_from_img, self._canvas_wh, dst=ground, flags=flags, borderMode=border)
         for u0, v0, u1, v1 in detail_boxes or ():
             # The box's pixel (x, y) is the frame's (u0 + x, v0 + y).
             from_box = texel_from_img @ np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
-            region = frame[v0:v1, u0:u1]
-            cv2.warpPerspective(texture, from_box, (u1 - u0, v1 - v0), dst=region,
+            cv2.warpPerspective(texture, from_box, (u1 - u0, v1 - v0), dst=ground[v0:v1, u0:u1],
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border)
+        cv2.cvtColor(ground, cv2.COLOR_BGRA2BGR, dst=frame)
         self._draw_sky(frame, R_world_cam)
 
     def _view_inside(self, texel_from_img: np.ndarray, texture_px: int) -> bool:
