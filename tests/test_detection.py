@@ -151,6 +151,16 @@ def test_weird_frames_give_none(frame, method):
     assert PlatformDetector(DetectionConfig(method=method)).detect(frame) is None
 
 
+def test_a_view_all_red_in_two_levels_still_gives_the_top_it_shows():
+    # Low beside the deck: its top on the left touching three borders, its shaded side filling the rest. Every
+    # pixel is the deck's red, yet this is no deck too close to see (a view all red of one level is: above).
+    frame = np.full((480, 640, 3), [round(0.7 * c) for c in DECK_BGR], np.uint8)
+    frame[:, :400] = DECK_BGR
+    found = PlatformDetector(DetectionConfig()).detect(frame)
+    assert found is not None and found.clipped
+    assert found.centroid_px == pytest.approx((199.5, 239.5), abs=2.0)
+
+
 # ---- shape and size rejection ---------------------------------------------------
 
 

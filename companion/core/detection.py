@@ -351,7 +351,14 @@ class PlatformDetector:
         height, width = bgr.shape[:2]
         # INTER_NEAREST at an exact integer ratio takes source pixel s * x, a sample without averaging.
         sample = cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
-        blobs, _ = cv2.findContours(self.red_mask(sample), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        hsv = cv2.cvtColor(sample, cv2.COLOR_BGR2HSV)
+        red = self._red(hsv)
+        if (u1 - u0, v1 - v0) == (width, height) and cv2.countNonZero(red) == red.size and not self._two_level(hsv):
+            # The whole view is the deck's red, of one brightness (no top to split from shaded sides): a deck too
+            # close to detect, touching every border. At full resolution that costs a millisecond to find nothing
+            # (on the deck, and taking off from it or touching down on it, a quarter of a campaign's frames).
+            return []
+        blobs, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         areas = [cv2.contourArea(b) for b in blobs]
         cut_sides = (u0 > 0, v0 > 0, u1 < width, v1 < height)
         pad = s + self._pad_px
@@ -421,18 +428,24 @@ class PlatformDetector:
             if found:
                 return
 
+    def _two_level(self, hsv: np.ndarray, mask: np.ndarray | None = None) -> int | None:
+        """Otsu's threshold on the value of hsv's pixels (within mask) if they are clearly of two brightness levels
+        and split_shaded_sides is on (see DetectionConfig), else None."""
+        c = self.config
+        if not c.split_shaded_sides:
+            return None
+        threshold, separation, contrast = _otsu_u8(cv2.calcHist([hsv], [2], mask, [256], [0, 256]).ravel())
+        return threshold if separation >= c.split_min_separation and contrast >= c.split_min_contrast else None
+
     def _tops(self, hsv, blob_mask):
         """The deck top's pixels in a blob: first with the shaded sides split off (if that split is clean), then
         the whole blob, for a split that found no deck (say a ring of compressed edge pixels split from the
         top: the split must not depend on how one renderer draws decks)."""
-        c = self.config
-        if c.split_shaded_sides:
-            value_counts = cv2.calcHist([hsv], [2], blob_mask, [256], [0, 256]).ravel()
-            threshold, separation, contrast = _otsu_u8(value_counts)
-            if separation >= c.split_min_separation and contrast >= c.split_min_contrast:
-                # Value > threshold on the value plane alone: half the time of an inRange on all three.
-                brighter = cv2.threshold(cv2.extractChannel(hsv, 2), threshold, _MASK_ON, cv2.THRESH_BINARY)[1]
-                yield cv2.bitwise_and(blob_mask, brighter)
+        threshold = self._two_level(hsv, blob_mask)
+        if threshold is not None:
+            # Value > threshold on the value plane alone: half the time of an inRange on all three.
+            brighter = cv2.threshold(cv2.extractChannel(hsv, 2), threshold, _MASK_ON, cv2.THRESH_BINARY)[1]
+            yield cv2.bitwise_and(blob_mask, brighter)
         yield blob_mask
 
     def _parts(self, top, offset, width, height, expected_area_px):
