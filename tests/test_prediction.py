@@ -199,3 +199,35 @@ def test_a_shift_of_the_world_frame_moves_the_estimate_and_later_measurements_ag
     after = p.estimate(1.0)
     assert after.p_world[1] - before.p_world[1] == pytest.approx(10.0) and after.v_world == before.v_world
     assert p.update(1.0, (1.0 + 0.5 * 1.0, 12.0))       # the next measurement, in the new frame: not gated out
+
+
+@pytest.mark.parametrize("config", [
+    PAPER, DEFAULT,
+    PredictionConfig(q_model="white_noise", q=0.3, r=0.02, motion_model="constant_acceleration"),
+    PredictionConfig(q_model="white_noise", q=0.3, r=0.02, motion_model="constant_acceleration", acceleration_tau_s=2.0),
+], ids=["paper", "default", "constant_acceleration", "singer"])
+def test_the_filter_is_filterpys_kalman_filter(config):
+    # The filter's equations are written out (filterpy's general filter cost most of the core's filter time);
+    # filterpy's own, fed the same matrices, must give the same estimate at every step.
+    from filterpy.kalman import KalmanFilter
+
+    from companion.core.prediction import _F
+
+    pred = PlatformPredictor(config)
+    rng = np.random.default_rng(4)
+    t, ref = 0.0, None
+    for _ in range(400):
+        t += rng.uniform(0.01, 0.05)                   # irregular frames
+        z = (0.5 * t + 0.05 * rng.standard_normal(), -0.2 * t + 0.05 * rng.standard_normal())
+        pred.update(t, z)
+        if ref is None:
+            n = len(pred.kf.x)
+            ref = KalmanFilter(dim_x=n, dim_z=2)
+            ref.x, ref.P, ref.H, ref.R = pred.kf.x.copy(), pred.kf.P.copy(), np.eye(2, n), config.r * np.eye(2)
+            t_ref = t
+            continue
+        ref.predict(F=_F(t - t_ref, pred._order, pred._tau_s), Q=pred._Q(t - t_ref))
+        ref.update(np.array(z))
+        t_ref = t
+        np.testing.assert_allclose(pred.kf.x, ref.x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(pred.kf.P, ref.P, rtol=1e-9, atol=1e-12)

@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 Q_MODELS = ("constant", "white_noise")
 MOTION_MODELS = ("constant_velocity", "constant_acceleration")
@@ -132,12 +131,46 @@ def white_noise_Q(order: int, dt: float, var: float) -> np.ndarray:
     return np.array(q) * var
 
 
+class _Kalman:
+    """A linear Kalman filter whose measurement is the state's first two components (the position), with
+    filterpy's equations (the Joseph form of the covariance update) written out for this one case: filterpy's
+    general KalmanFilter cost 40 us a frame here, most of the core's filter time."""
+
+    __slots__ = ("x", "P", "R")
+
+    def __init__(self, x: np.ndarray, P: np.ndarray, r: float):
+        self.x, self.P, self.R = x, P, r * np.eye(2)
+
+    def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + Q
+
+    def innovation(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The measurement's residual and its covariance."""
+        return z - self.x[:2], self.P[:2, :2] + self.R
+
+    def update(self, z: np.ndarray) -> None:
+        y, S = self.innovation(z)
+        K = self.P[:, :2] @ _inverse_2x2(S)
+        I_KH = np.eye(len(self.x))
+        I_KH[:, :2] -= K
+        self.x = self.x + K @ y
+        self.P = I_KH @ self.P @ I_KH.T + K @ self.R @ K.T
+
+
+def _inverse_2x2(m: np.ndarray) -> np.ndarray:
+    """The inverse of a 2 x 2 matrix in closed form (np.linalg's per-call cost is several times the arithmetic)."""
+    (a, b), (c, d) = m.tolist()
+    det = a * d - b * c
+    return np.array(((d / det, -b / det), (-c / det, a / det)))
+
+
 class PlatformPredictor:
     """Kalman filter over the platform's world position; time comes in with each call."""
 
     def __init__(self, config: PredictionConfig):
         self.config = config
-        self.kf: KalmanFilter | None = None
+        self.kf: _Kalman | None = None
         self.t_last: float | None = None
         self.rejected = 0
         self.gate_resets = 0                 # re-initialisations after gate_reset_s of rejections
@@ -146,6 +179,7 @@ class PlatformPredictor:
         steps = int(round(config.path_time_s / config.time_step_s))
         self._tau_s = config.acceleration_tau_s
         self._path_F = tuple(_F(k * config.time_step_s, self._order, self._tau_s) for k in range(steps + 1))
+        self._step: tuple[float | None, np.ndarray | None, np.ndarray | None] = (None, None, None)   # dt, F, Q
 
     def reset(self) -> None:
         self.kf, self.t_last, self._rejected_since = None, None, None
@@ -169,25 +203,22 @@ class PlatformPredictor:
             self.reset()
         if self.kf is None:
             n = 2 * self._order
-            kf = KalmanFilter(dim_x=n, dim_z=2)
-            kf.x = np.zeros(n)
-            kf.x[:2] = p_world_xy
-            kf.P = np.diag([c.r, c.r, c.initial_velocity_var, c.initial_velocity_var,
-                            c.initial_acceleration_var, c.initial_acceleration_var][:n])
-            kf.H = np.eye(2, n)
-            kf.R = c.r * np.eye(2)
-            self.kf, self.t_last = kf, t
+            x = np.zeros(n)
+            x[:2] = p_world_xy
+            P = np.diag([c.r, c.r, c.initial_velocity_var, c.initial_velocity_var,
+                         c.initial_acceleration_var, c.initial_acceleration_var][:n])
+            self.kf, self.t_last = _Kalman(x, P, c.r), t
             return True
         dt = max(t - self.t_last, 1e-3)
         kf = self.kf
-        kf.F, kf.Q = _F(dt, self._order, self._tau_s), self._Q(dt)
-        kf.predict()
+        if self._step[0] != dt:                 # the frames' interval repeats: built once for it
+            self._step = (dt, _F(dt, self._order, self._tau_s), self._Q(dt))
+        kf.predict(*self._step[1:])
         self.t_last = t
         z = np.array(p_world_xy, dtype=float)
         if c.gate_sigma > 0:
-            y = z - kf.H @ kf.x
-            S = kf.H @ kf.P @ kf.H.T + kf.R
-            if float(y @ np.linalg.solve(S, y)) > c.gate_sigma ** 2:
+            y, S = kf.innovation(z)
+            if float(y @ _inverse_2x2(S) @ y) > c.gate_sigma ** 2:
                 self.rejected += 1
                 self._rejected_since = t if self._rejected_since is None else self._rejected_since
                 if not (c.gate_reset_s > 0 and t - self._rejected_since >= c.gate_reset_s):
@@ -206,7 +237,8 @@ class PlatformPredictor:
         if self.kf is None:
             return None
         c = self.config
-        x = _F(max(t - self.t_last, 0.0), self._order, self._tau_s) @ self.kf.x
+        ahead = t - self.t_last
+        x = self.kf.x if ahead <= 0.0 else _F(ahead, self._order, self._tau_s) @ self.kf.x
         path = tuple((float(p[0]), float(p[1])) for p in (F @ x for F in self._path_F))
         a = (float(x[4]), float(x[5])) if self._order == 3 else (0.0, 0.0)
         return PlatformEstimate(t, (float(x[0]), float(x[1])), (float(x[2]), float(x[3])), path, path[c.target_index], a,
