@@ -1,6 +1,6 @@
 """The core is pure (DESIGN.md "Functional core, imperative shell"): importing it loads no shell.
 
-numpy, OpenCV and filterpy bring their own imports (OpenCV loads socket, say); ours must bring none.
+numpy and OpenCV bring their own imports (OpenCV loads socket, say); ours must bring none.
 """
 from __future__ import annotations
 
