@@ -292,11 +292,15 @@ class PlatformDetector:
         self._pad_px = c.blur_kernel_px // 2 + 2
 
     def red_fraction(self, bgr_frame: np.ndarray) -> float:
-        """The share of the frame in the deck's colour (0..1), on a quarter-size copy: a view that is mostly
-        deck is a deck too close to be detected, not a lost one."""
+        """The share of the frame in the deck's colour (0..1), on the sample of every _SAMPLE_STEP-th pixel of
+        every _SAMPLE_STEP-th row: a view that is mostly deck is a deck too close to be detected, not a lost
+        one. (Sampled, not averaged: an average of red and ground is neither, and costs ten times more.)"""
         if not is_bgr8(bgr_frame):
             return 0.0
-        red = self.red_mask(cv2.resize(bgr_frame, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA))
+        height, width = bgr_frame.shape[:2]
+        size = (max(width // _SAMPLE_STEP, 1), max(height // _SAMPLE_STEP, 1))
+        red = self.red_mask(cv2.resize(bgr_frame[:size[1] * _SAMPLE_STEP, :size[0] * _SAMPLE_STEP], size,
+                                       interpolation=cv2.INTER_NEAREST))
         return float(cv2.countNonZero(red)) / red.size
 
     def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None,
@@ -353,7 +357,7 @@ class PlatformDetector:
         sample = cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
         hsv = cv2.cvtColor(sample, cv2.COLOR_BGR2HSV)
         red = self._red(hsv)
-        if (u1 - u0, v1 - v0) == (width, height) and cv2.countNonZero(red) == red.size and not self._two_level(hsv):
+        if (u1 - u0, v1 - v0) == (width, height) and cv2.countNonZero(red) == red.size and self._two_level(hsv) is None:
             # The whole view is the deck's red, of one brightness (no top to split from shaded sides): a deck too
             # close to detect, touching every border. At full resolution that costs a millisecond to find nothing
             # (on the deck, and taking off from it or touching down on it, a quarter of a campaign's frames).
