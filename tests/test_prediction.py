@@ -115,6 +115,12 @@ def test_invalid_target_index_is_refused():
         PredictionConfig(target_index=3)
 
 
+@pytest.mark.parametrize("r, q", [(0.0, 2.0), (-1.0, 2.0), (float("nan"), 2.0), (2.0, -0.1)])
+def test_a_measurement_variance_not_above_0_or_a_negative_process_noise_is_refused(r, q):
+    with pytest.raises(ValueError, match="r must be > 0"):
+        PredictionConfig(r=r, q=q)
+
+
 def _feed_circle(pred, v=0.7, w=0.07, seconds=30.0, rate=30.0, noise=0.05, seed=0):
     """The deck on a circle (speed v, turn rate w) measured with noise; returns the last time."""
     rng = np.random.default_rng(seed)

@@ -55,9 +55,11 @@ to the brightest level fails once the top saturates in bright light.
 Speed: red blobs are found on a sample of every 4th pixel of every 4th row
 (the whole frame, or a search box around the last detection when that is
 large), and only the box around each is converted and examined at full
-resolution. The per-blob steps work on plain floats and single matrix
-products where numpy's per-call cost would dominate (a deck's outline has a
-few hundred points, its quadrilateral four).
+resolution. A whole view whose every sample is the deck's red, of one
+brightness, is a deck too close to detect and is answered from the sample. The
+per-blob steps work on plain floats and single matrix products where numpy's
+per-call cost would dominate (a deck's outline has a few hundred points, its
+quadrilateral four).
 
 A red thing touching the deck in the image (a tarp of the deck's red) joins
 it into one blob that is no square. Such a blob is cut between its deepest

@@ -66,6 +66,8 @@ class PredictionConfig:
         if not self.acceleration_tau_s > 0:
             raise ValueError(f"acceleration_tau_s: must be > 0 (inf: a constant acceleration), got "
                              f"{self.acceleration_tau_s!r}")
+        if not (self.r > 0 and self.q >= 0):
+            raise ValueError(f"r must be > 0 (the measurement's variance) and q >= 0, got r={self.r!r}, q={self.q!r}")
         if self.time_step_s <= 0 or self.path_time_s < 0:
             raise ValueError("time_step_s must be > 0 and path_time_s >= 0")
         if not 0 <= self.target_index <= round(self.path_time_s / self.time_step_s):
@@ -133,8 +135,8 @@ def white_noise_Q(order: int, dt: float, var: float) -> np.ndarray:
 
 class _Kalman:
     """A linear Kalman filter whose measurement is the state's first two components (the position), with
-    filterpy's equations (the Joseph form of the covariance update) written out for this one case: filterpy's
-    general KalmanFilter cost 40 us a frame here, most of the core's filter time."""
+    filterpy's equations (the Joseph form of the covariance update) written out for this one case: with filterpy's
+    general KalmanFilter a frame's update and estimate took 63 us here, with this 25 us."""
 
     __slots__ = ("x", "P", "R")
 
