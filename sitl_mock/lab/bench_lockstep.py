@@ -1,7 +1,7 @@
 """Lockstep speed: how many times faster than real time a campaign flight runs on one core, and where the
 time of a frame goes.
 
-Usage: python -m sitl_mock.lab.bench_lockstep [--cycles N] [--seed S] [--controller NAME]
+Usage: python -m sitl_mock.lab.bench_lockstep [--cycles N] [--seed S] [--controller NAME] [--repeat K]
 
 Flies the lifelong campaign's flight (`sitl-mock campaign --scenario lifelong`: the paper's path and
 speeds, the built-in world with the paper's 2 m/s limit, every frame rendered at 640x480 and detected at
@@ -17,6 +17,10 @@ The parts are timed in the thread's CPU time, which a busy machine (other proces
 inflates less than wall time; each timed call adds a few microseconds of the timer itself. The real-time
 factor is simulated time over the wall time of the whole flight, the CPU factor over its CPU time; on an
 idle core the two agree. Report `uptime`'s load average with either.
+
+The flight is deterministic, so `--repeat K` flies the same work K times and reports the fastest (the least
+disturbed by other work on the machine) in full, and the spread of all K: on a shared machine one run's
+figure swung by 30 % within minutes.
 """
 from __future__ import annotations
 
@@ -113,9 +117,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cycles", type=int, default=3, help="lifelong attempts (default 3)")
     parser.add_argument("--seed", type=int, default=1, help="the flight's seed (default 1, the campaign's)")
     parser.add_argument("--controller", default="default", help="companion configuration (default: default)")
+    parser.add_argument("--repeat", type=int, default=1, help="fly it K times, report the fastest (default 1)")
     args = parser.parse_args(argv)
-    print("\n".join(report(bench_lockstep(args.cycles, args.seed, args.controller))))
+    if args.repeat < 1:
+        parser.error("--repeat must be at least 1")
+    benches = [bench_lockstep(args.cycles, args.seed, args.controller) for _ in range(args.repeat)]
+    fastest = min(benches, key=lambda b: b.wall_s)
+    print("\n".join(report(fastest)))
+    if args.repeat > 1:
+        print(spread(benches))
     return 0
+
+
+def spread(benches: list[LockstepBench]) -> str:
+    """One line: the real-time factors of repeated runs of the same flight, fastest first."""
+    factors = sorted((b.x_realtime for b in benches), reverse=True)
+    return (f"  {len(factors)} runs, fastest reported: " + ", ".join(f"{x:.2f}x" for x in factors)
+            + f" real time (median {factors[len(factors) // 2]:.2f}x)")
 
 
 if __name__ == "__main__":
