@@ -300,9 +300,7 @@ class PlatformDetector:
         if not is_bgr8(bgr_frame):
             return 0.0
         height, width = bgr_frame.shape[:2]
-        size = (max(width // _SAMPLE_STEP, 1), max(height // _SAMPLE_STEP, 1))
-        red = self.red_mask(cv2.resize(bgr_frame[:size[1] * _SAMPLE_STEP, :size[0] * _SAMPLE_STEP], size,
-                                       interpolation=cv2.INTER_NEAREST))
+        red = self.red_mask(_sample(bgr_frame, 0, 0, max(width // _SAMPLE_STEP, 1), max(height // _SAMPLE_STEP, 1)))
         return float(cv2.countNonZero(red)) / red.size
 
     def detect(self, bgr_frame: np.ndarray, expected_area_px: float | None = None,
@@ -355,9 +353,7 @@ class PlatformDetector:
         if (u1 - u0) * (v1 - v0) < _SAMPLE_MIN_PX or cols < 2 or rows < 2:
             return [region]
         height, width = bgr.shape[:2]
-        # INTER_NEAREST at an exact integer ratio takes source pixel s * x, a sample without averaging.
-        sample = cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
-        hsv = cv2.cvtColor(sample, cv2.COLOR_BGR2HSV)
+        hsv = cv2.cvtColor(_sample(bgr, u0, v0, cols, rows), cv2.COLOR_BGR2HSV)
         red = self._red(hsv)
         if (u1 - u0, v1 - v0) == (width, height) and cv2.countNonZero(red) == red.size and self._two_level(hsv) is None:
             # The whole view is the deck's red, of one brightness (no top to split from shaded sides): a deck too
@@ -916,6 +912,13 @@ def worthwhile_box(box, width: int, height: int, min_side_px: int) -> tuple[int,
     if u1 - u0 > min_side_px and v1 - v0 > min_side_px and (u1 - u0) * (v1 - v0) < _ROI_WORTH_SHARE * width * height:
         return u0, v0, u1, v1
     return None
+
+
+def _sample(bgr: np.ndarray, u0: int, v0: int, cols: int, rows: int) -> np.ndarray:
+    """Every _SAMPLE_STEP-th pixel of every _SAMPLE_STEP-th row from (u0, v0), cols x rows of them: INTER_NEAREST
+    at an exact integer ratio takes source pixel s * x, a sample without averaging."""
+    s = _SAMPLE_STEP
+    return cv2.resize(bgr[v0:v0 + s * rows, u0:u0 + s * cols], (cols, rows), interpolation=cv2.INTER_NEAREST)
 
 
 def is_bgr8(frame: object) -> bool:
